@@ -1,0 +1,33 @@
+"""diffhall: a differentiable renderer of the Hall illumination model, in JAX."""
+
+from .render import DEFAULT_TILE_SIZE, render, render_terms
+from .scene import (
+    Camera,
+    Lights,
+    Materials,
+    Medium,
+    Planes,
+    Scene,
+    SceneError,
+    Spheres,
+    make_camera,
+    make_scene,
+)
+from .trace import TERMS
+
+__all__ = [
+    "Camera",
+    "DEFAULT_TILE_SIZE",
+    "Lights",
+    "Materials",
+    "Medium",
+    "Planes",
+    "Scene",
+    "SceneError",
+    "Spheres",
+    "TERMS",
+    "make_camera",
+    "make_scene",
+    "render",
+    "render_terms",
+]

@@ -1,0 +1,44 @@
+"""Camera rays (SPEC.md §2)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .safe import safe_normalize
+from .scene import Camera
+
+
+def sample_points(width: int, height: int, spp: int) -> np.ndarray:
+    """Image-plane points (px, py), pixel-major: shape (height * width * spp, 2).
+
+    Pixel (c, r) averages the k × k points (c + (a + 0.5)/k, r + (b + 0.5)/k).
+    Static (NumPy): it depends only on the image's structure.
+    """
+    k = int(round(spp**0.5))
+    offsets = (np.arange(k) + 0.5) / k
+    a, b = np.meshgrid(offsets, offsets, indexing="xy")
+    sub = np.stack([a.ravel(), b.ravel()], axis=-1)  # (spp, 2)
+    r, c = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    pix = np.stack([c.ravel(), r.ravel()], axis=-1).astype(float)  # (H*W, 2)
+    return (pix[:, None, :] + sub[None, :, :]).reshape(-1, 2)
+
+
+def camera_basis(camera: Camera) -> tuple[Array, Array, Array]:
+    """(forward, right, true_up) of the camera."""
+    forward = safe_normalize(camera.look_at - camera.eye)
+    right = safe_normalize(jnp.cross(forward, camera.up))
+    true_up = jnp.cross(right, forward)
+    return forward, right, true_up
+
+
+def primary_directions(camera: Camera, points: Float[Array, "N 2"]) -> Float[Array, "N 3"]:
+    """Unit ray directions through image-plane points (px, py)."""
+    forward, right, true_up = camera_basis(camera)
+    aspect = camera.width / camera.height
+    t = jnp.tan(jnp.deg2rad(camera.fov) / 2)
+    points = jnp.asarray(points, dtype=camera.eye.dtype)
+    sx = (2 * points[:, 0:1] / camera.width - 1) * t * aspect
+    sy = (1 - 2 * points[:, 1:2] / camera.height) * t
+    return safe_normalize(forward + sx * right + sy * true_up)

@@ -1,0 +1,85 @@
+"""The Hall illumination model: one function per term of SPEC.md §1.
+
+Arguments are named by the symbols of SPEC.md and broadcast over a leading ray
+axis; colours have a trailing spectrum axis C, scalars per ray have shape (N, 1).
+Light-dependent terms take one light; the tracer sums over lights.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from .safe import dot, fresnel_reflectance, safe_normalize, safe_pow
+
+
+def ambient(k_dr: Array, I_a: Array, F_dr: Array) -> Array:
+    """k_dr I_a F_dr."""
+    return k_dr * I_a * F_dr
+
+
+def diffuse(k_dr: Array, I_l: Array, F_dr: Array, S: Array, N: Array, L: Array) -> Array:
+    """[N·L > 0] S k_dr I_l F_dr (N·L)."""
+    NL = dot(N, L)
+    return jnp.where(NL > 0, S * k_dr * I_l * F_dr * NL, 0.0)
+
+
+def specular_reflection(
+    k_sr: Array, I_l: Array, F_sr: Array, S: Array, N: Array, L: Array, V: Array, n: Array
+) -> Array:
+    """[N·L > 0] S k_sr I_l F_sr max(0, N·H)^n, H = normalize(L + V)."""
+    NL = dot(N, L)
+    H = safe_normalize(L + V)
+    return jnp.where(NL > 0, S * k_sr * I_l * F_sr * safe_pow(dot(N, H), n), 0.0)
+
+
+def transmission_halfway(D: Array, V: Array, beta: Array) -> Array:
+    """H' = normalize((beta D - V) / (beta - 1)); D is the light's direction of travel.
+
+    Normalising makes the division a sign, so this is finite at beta = 1 (where the
+    term using it is 0 anyway).
+    """
+    return jnp.sign(beta - 1.0) * safe_normalize(beta * D - V)
+
+
+def specular_transmission(
+    k_st: Array, I_l: Array, F_st: Array, S: Array, N: Array, L: Array, V: Array,
+    n_t: Array, beta: Array,
+) -> Array:
+    """[N·L < 0] S k_st I_l F_st max(0, N·H')^n_t, 0 unless D·V >= min(beta, 1/beta).
+
+    beta = eta_far / eta_near. Beyond Hall's critical-angle test no microfacet can
+    refract the light into V; at beta = 1 the term is 0.
+    """
+    D = -L
+    H_t = transmission_halfway(D, V, beta)
+    refractable = (dot(D, V) >= jnp.minimum(beta, 1.0 / beta)) & (beta != 1.0)
+    lit = (dot(N, L) < 0) & refractable
+    return jnp.where(lit, S * k_st * I_l * F_st * safe_pow(dot(N, H_t), n_t), 0.0)
+
+
+def attenuation(T: Array, dist: Array, hit: Array) -> Array:
+    """T^dist along a secondary ray; 1 for a ray that hit nothing (background is unattenuated)."""
+    return jnp.where(hit, safe_pow(T, dist), 1.0)
+
+
+def specular_reflection_from_surfaces(
+    k_sr: Array, F_sr: Array, I_sr: Array, T_near: Array, dist_r: Array, hit_r: Array
+) -> Array:
+    """k_sr F_sr I_sr T_near^dist_r; hit_r says whether the reflected ray hit a surface."""
+    return k_sr * F_sr * I_sr * attenuation(T_near, dist_r, hit_r)
+
+
+def specular_transmission_from_surfaces(
+    k_st: Array, F_st: Array, I_st: Array, T_far: Array, dist_t: Array, hit_t: Array,
+    exists: Array,
+) -> Array:
+    """k_st F_st I_st T_far^dist_t; 0 where there is no transmitted ray (total internal
+    reflection)."""
+    term = k_st * F_st * I_st * attenuation(T_far, dist_t, hit_t)
+    return jnp.where(exists, term, 0.0)
+
+
+def dielectric_reflectance(N: Array, V: Array, eta_near: Array, eta_far: Array) -> Array:
+    """R, the unpolarised Fresnel reflectance from eta_near into eta_far at angle (V, N)."""
+    return fresnel_reflectance(dot(N, V), eta_near, eta_far)

@@ -1,0 +1,112 @@
+"""The public rendering entry points: whole images, split into tiles of pixels.
+
+The pixel axis is a plain batch. It is cut into tiles of ``tile_size`` pixels that
+``lax.map`` traces one after another, each under ``jax.checkpoint``: reverse-mode
+gradients then keep only one tile's intermediates alive, so their memory does not
+grow with the image.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .camera import primary_directions
+from .scene import Camera, Scene
+from .trace import TERMS, trace
+
+DEFAULT_TILE_SIZE = 4096
+"""Pixels per tile. Large enough to keep the vector units busy, small enough that
+one tile's reverse-mode intermediates stay in the tens of MB."""
+
+
+def _tile_points(camera: Camera, spp: int, tile: Array, tile_size: int) -> Array:
+    """Image-plane points of the pixels of one tile, pixel-major: (tile_size * spp, 2)."""
+    k = int(round(spp**0.5))
+    offsets = (np.arange(k) + 0.5) / k
+    a, b = np.meshgrid(offsets, offsets, indexing="xy")
+    sub = jnp.asarray(np.stack([a.ravel(), b.ravel()], axis=-1), dtype=camera.eye.dtype)
+    # padding pixels past the image's end wrap around; they are cropped afterwards
+    pixel = (tile * tile_size + jnp.arange(tile_size)) % (camera.width * camera.height)
+    cr = jnp.stack([pixel % camera.width, pixel // camera.width], axis=-1)
+    points = cr.astype(camera.eye.dtype)[:, None, :] + sub[None, :, :]
+    return points.reshape(-1, 2)
+
+
+def _terms_flat(
+    scene: Scene, camera: Camera, tile_size: int, progress: Callable[[int, int], None] | None
+) -> dict[str, Array]:
+    """Per-pixel terms (H * W, C) for one camera, traced tile by tile."""
+    n_pixels = camera.width * camera.height
+    tile_size = min(tile_size, n_pixels)
+    n_tiles = -(-n_pixels // tile_size)
+    spp = scene.spp
+
+    @jax.checkpoint
+    def one_tile(tile):
+        points = _tile_points(camera, spp, tile, tile_size)
+        d = primary_directions(camera, points)
+        o = jnp.broadcast_to(camera.eye, d.shape)
+        terms = trace(scene, o, d)
+        return {k: v.reshape(tile_size, spp, -1).mean(axis=1) for k, v in terms.items()}
+
+    def body(tile):
+        if progress is not None:
+            jax.debug.callback(progress, tile + 1, n_tiles)
+        return one_tile(tile)
+
+    if n_tiles == 1:
+        out = body(jnp.asarray(0))
+        return {k: v[:n_pixels] for k, v in out.items()}
+    out = jax.lax.map(body, jnp.arange(n_tiles))
+    return {k: v.reshape(n_tiles * tile_size, -1)[:n_pixels] for k, v in out.items()}
+
+
+@functools.partial(jax.jit, static_argnames=("camera", "tile_size", "progress"))
+def _render(scene: Scene, camera: int, tile_size: int, progress=None) -> Array:
+    cam = scene.cameras[camera]
+    terms = _terms_flat(scene, cam, tile_size, progress)
+    image = sum(terms.values())
+    return image.reshape(cam.height, cam.width, -1)
+
+
+@functools.partial(jax.jit, static_argnames=("camera", "tile_size"))
+def _render_terms(scene: Scene, camera: int, tile_size: int) -> dict[str, Array]:
+    cam = scene.cameras[camera]
+    terms = _terms_flat(scene, cam, tile_size, None)
+    return {k: v.reshape(cam.height, cam.width, -1) for k, v in terms.items()}
+
+
+def render(
+    scene: Scene,
+    camera: str | int | None = None,
+    *,
+    tile_size: int = DEFAULT_TILE_SIZE,
+    progress: Callable[[int, int], None] | None = None,
+) -> Float[Array, "H W C"]:
+    """Render ``scene`` through ``camera`` (a name or index; the first by default).
+
+    Returns linear radiance of shape (height, width, C) in the scene's float dtype.
+    jit-compiled; differentiable with respect to every leaf of ``scene`` in both
+    modes. ``progress(done, total)`` is called as tiles finish, if given.
+    """
+    return _render(scene, scene.camera_index(camera), int(tile_size), progress)
+
+
+def render_terms(
+    scene: Scene, camera: str | int | None = None, *, tile_size: int = DEFAULT_TILE_SIZE
+) -> dict[str, Float[Array, "H W C"]]:
+    """The image split into SPEC.md §1's six terms at the primary hit.
+
+    Keys are ``diffhall.TERMS`` plus ``"background"`` (the background colour of
+    pixels whose camera ray hit nothing); the values sum to :func:`render`.
+    """
+    return _render_terms(scene, scene.camera_index(camera), int(tile_size))
+
+
+__all__ = ["render", "render_terms", "TERMS", "DEFAULT_TILE_SIZE"]

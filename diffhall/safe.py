@@ -1,0 +1,94 @@
+"""NaN- and Inf-free math: every guarded function the renderer needs, in one place.
+
+All of these use the double-``where`` trick: the unsafe operation is fed a harmless
+input wherever its result is not wanted, because ``jnp.where`` alone still
+differentiates the untaken branch, and ``0 * inf`` there is NaN in the gradient.
+
+Conventions where the true derivative is unbounded or undefined (SPEC.md §1):
+
+- ``safe_sqrt`` at 0: value 0, derivative 0 (the one-sided derivative is +inf).
+- ``safe_pow(x, n)`` for x <= 0: value 0 and derivative 0 in x and n (also n = 0).
+  For 0 < x < ``POW_FLOOR`` the base is floored there, so ``d/dx`` stays finite
+  for exponents below 1 (the true derivative grows without bound as x -> 0).
+- ``safe_normalize`` of a zero vector: the zero vector, derivative 0.
+- ``safe_div`` by 0: 0.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array
+
+# Below this a positive pow base is floored. 1e-30 is representable in float32 and
+# keeps n * x^(n-1) finite there for every n >= 0 (at n = 0 the factor n is 0).
+POW_FLOOR = 1e-30
+
+
+def dot(a: Array, b: Array) -> Array:
+    """Dot product over the last axis, keeping it (shape (..., 1))."""
+    return jnp.sum(a * b, axis=-1, keepdims=True)
+
+
+def safe_sqrt(x: Array) -> Array:
+    """sqrt(max(x, 0)), with derivative 0 where x <= 0."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+def safe_norm(v: Array) -> Array:
+    """|v| over the last axis (keepdims), derivative 0 at v = 0."""
+    return safe_sqrt(dot(v, v))
+
+
+def safe_normalize(v: Array) -> Array:
+    """v / |v| over the last axis; the zero vector maps to itself."""
+    sq = dot(v, v)
+    nonzero = sq > 0
+    inv = jnp.where(nonzero, 1.0 / jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+    return v * inv
+
+
+def safe_div(a: Array, b: Array) -> Array:
+    """a / b, and 0 where b == 0."""
+    nonzero = b != 0
+    return jnp.where(nonzero, a / jnp.where(nonzero, b, 1.0), 0.0)
+
+
+def safe_pow(x: Array, n: Array) -> Array:
+    """max(0, x)^n: 0 wherever x <= 0 for every n >= 0 (n = 0 included)."""
+    positive = x > 0
+    base = jnp.where(positive, jnp.maximum(x, POW_FLOOR), 1.0)
+    return jnp.where(positive, jnp.exp(n * jnp.log(base)), 0.0)
+
+
+def reflect(V: Array, N: Array) -> Array:
+    """The mirror direction R = 2 (N·V) N - V."""
+    return 2.0 * dot(N, V) * N - V
+
+
+def refract(V: Array, N: Array, eta_r: Array) -> tuple[Array, Array]:
+    """Snell transmission direction and whether it exists (False under TIR).
+
+    Tdir = (eta_r (N·V) - sqrt(1 - eta_r² (1 - (N·V)²))) N - eta_r V, with
+    eta_r = eta_near / eta_far; N faces V. Under total internal reflection the
+    direction returned is a harmless unit vector (-N) with a zero derivative.
+    """
+    cos_i = dot(N, V)
+    k = 1.0 - eta_r**2 * (1.0 - cos_i**2)
+    exists = k >= 0
+    T = (eta_r * cos_i - safe_sqrt(k)) * N - eta_r * V
+    return jnp.where(exists, T, -N), exists[..., 0]
+
+
+def fresnel_reflectance(cos_i: Array, eta_near: Array, eta_far: Array) -> Array:
+    """Unpolarised Fresnel reflectance R from eta_near into eta_far at cos_i = N·V.
+
+    R = 1 under total internal reflection (and at its edge), R = 0 at eta_near = eta_far.
+    """
+    cos_i = jnp.clip(cos_i, 0.0, 1.0)
+    sin_t2 = (eta_near / eta_far) ** 2 * (1.0 - cos_i**2)
+    tir = sin_t2 >= 1.0
+    cos_t = safe_sqrt(1.0 - sin_t2)
+    rs = safe_div(eta_near * cos_i - eta_far * cos_t, eta_near * cos_i + eta_far * cos_t)
+    rp = safe_div(eta_near * cos_t - eta_far * cos_i, eta_near * cos_t + eta_far * cos_i)
+    return jnp.where(tir, 1.0, 0.5 * (rs**2 + rp**2))

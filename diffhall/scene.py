@@ -1,0 +1,407 @@
+"""The scene as a JAX pytree: structure static, every physical value a traced leaf.
+
+Objects of one type are stacked into arrays (spheres: ``center (n, 3)``,
+``radius (n,)``); materials are stacked per field. Counts, names, the material
+of each object, checker and Fresnel modes, depth, spp and image sizes are static
+(part of the tree structure), so changing any *value* never recompiles.
+
+Colours have a trailing spectrum axis of length C (3 for RGB, but nothing assumes 3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+
+class SceneError(ValueError):
+    """Bad scene input: the message names what is wrong and where."""
+
+
+def _array(x: Any) -> Array:
+    """A float leaf in JAX's default float dtype (float32, or float64 under x64)."""
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+class Camera(eqx.Module):
+    """A pinhole camera (SPEC.md §2)."""
+
+    eye: Float[Array, 3]  # the camera's position
+    look_at: Float[Array, 3]  # a point the camera looks at
+    up: Float[Array, 3]  # the approximate up direction
+    fov: Float[Array, ""]  # the vertical field of view, degrees
+    width: int = eqx.field(static=True)  # image width in pixels
+    height: int = eqx.field(static=True)  # image height in pixels
+    name: str = eqx.field(static=True, default="default")  # the camera's unique name
+
+
+class Lights(eqx.Module):
+    """All lights, stacked. w = 1 point light, w = 0 directional (towards the light)."""
+
+    position: Float[Array, "L 4"]  # homogeneous (x, y, z, w)
+    color: Float[Array, "L C"]  # I_l, the light's colour
+
+
+class Materials(eqx.Module):
+    """All materials, stacked per field (SPEC.md §3); index m is ``names[m]``."""
+
+    k_dr: Float[Array, " M"]  # diffuse reflection coefficient
+    k_sr: Float[Array, " M"]  # specular reflection coefficient
+    k_st: Float[Array, " M"]  # specular transmission coefficient
+    n: Float[Array, " M"]  # specular reflection exponent
+    n_t: Float[Array, " M"]  # specular transmission exponent n'
+    eta: Float[Array, " M"]  # index of refraction inside the material
+    F_dr: Float[Array, "M 2 C"]  # diffuse Fresnel colour; [m, 1] is the second checker colour
+    checker_size: Float[Array, " M"]  # checker cell size (unused for plain F_dr)
+    F_sr: Float[Array, "M C"]  # specular reflection Fresnel colour
+    F_st: Float[Array, "M C"]  # specular transmission Fresnel colour
+    T: Float[Array, "M C"]  # interior transmittance per unit length
+    names: tuple[str, ...] = eqx.field(static=True)  # material names, in order
+    checker: tuple[bool, ...] = eqx.field(static=True)  # F_dr is a checker
+    dielectric: tuple[bool, ...] = eqx.field(static=True)  # fresnel = "dielectric"
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            known = ", ".join(self.names)
+            raise SceneError(f"unknown material {name!r} (known: {known})") from None
+
+
+class Spheres(eqx.Module):
+    """All spheres, stacked."""
+
+    center: Float[Array, "S 3"]  # sphere centres
+    radius: Float[Array, " S"]  # sphere radii
+    material: tuple[int, ...] = eqx.field(static=True)  # material index of each sphere
+
+
+class Planes(eqx.Module):
+    """All infinite planes, stacked; ``normal`` points to the plane's outside."""
+
+    point: Float[Array, "P 3"]  # a point on each plane
+    normal: Float[Array, "P 3"]  # outward normal (normalised where used)
+    material: tuple[int, ...] = eqx.field(static=True)  # material index of each plane
+
+
+class Medium(eqx.Module):
+    """The space between objects."""
+
+    eta: Float[Array, ""]  # the medium's index of refraction
+    T: Float[Array, " C"]  # transmittance per unit length
+
+
+MATERIAL_SCALARS = ("k_dr", "k_sr", "k_st", "n", "n_t", "eta")
+MATERIAL_COLOURS = ("F_dr", "F_sr", "F_st", "T")
+MATERIAL_FIELDS = MATERIAL_SCALARS + MATERIAL_COLOURS
+MATERIAL_DEFAULTS: dict[str, Any] = dict(
+    k_dr=0.0, k_sr=0.0, k_st=0.0, n=1.0, n_t=1.0, eta=1.0, F_dr=1.0, F_sr=1.0, F_st=1.0, T=1.0
+)
+
+
+class Scene(eqx.Module):
+    """A whole scene. Build one with :func:`make_scene` or :func:`diffhall.load_scene`.
+
+    ``objects`` records the order of SPEC.md's ``[[objects]]`` list as
+    ``(kind, index)`` pairs so that ``objects.I.FIELD`` paths and files round-trip.
+    """
+
+    cameras: tuple[Camera, ...]
+    lights: Lights
+    materials: Materials
+    spheres: Spheres
+    planes: Planes
+    medium: Medium
+    ambient: Float[Array, " C"]  # I_a, the ambient light
+    background: Float[Array, " C"]  # colour of rays that hit nothing
+    depth: int = eqx.field(static=True, default=3)  # ray-tree depth; 0 = local terms only
+    spp: int = eqx.field(static=True, default=1)  # samples per pixel, a perfect square
+    objects: tuple[tuple[str, int], ...] = eqx.field(static=True, default=())
+
+    @property
+    def n_channels(self) -> int:
+        """C, the length of the spectrum axis."""
+        return int(self.ambient.shape[-1])
+
+    def camera(self, camera: str | int | Camera | None = None) -> Camera:
+        """The camera named (or indexed) ``camera``; the first one by default."""
+        if isinstance(camera, Camera):
+            return camera
+        if camera is None:
+            return self.cameras[0]
+        if isinstance(camera, int):
+            return self.cameras[camera]
+        for cam in self.cameras:
+            if cam.name == camera:
+                return cam
+        names = ", ".join(c.name for c in self.cameras)
+        raise SceneError(f"unknown camera {camera!r} (known: {names})")
+
+    def camera_index(self, camera: str | int | None = None) -> int:
+        if camera is None:
+            return 0
+        if isinstance(camera, int):
+            if not 0 <= camera < len(self.cameras):
+                raise SceneError(f"camera index {camera} out of range")
+            return camera
+        return self.cameras.index(self.camera(camera))
+
+    def get(self, path: str) -> Array:
+        """The value at a parameter path such as ``materials.glass.eta`` (SPEC.md §4)."""
+        where, index = _locate(self, path)
+        return where(self)[index]
+
+    def set(self, path: str, value: Any) -> Scene:
+        """A copy of the scene with the value at ``path`` replaced; works on traced values."""
+        where, index = _locate(self, path)
+        old = where(self)
+        value = jnp.asarray(value, dtype=old.dtype)
+        target_shape = old[index].shape
+        if value.shape != target_shape:
+            try:
+                value = jnp.broadcast_to(value, target_shape)
+            except ValueError:
+                raise SceneError(
+                    f"{path}: expected a value of shape {target_shape}, got {value.shape}"
+                ) from None
+        new = old.at[index].set(value)
+        if where is _material_field("F_dr") and not self.materials.checker[index[0]]:
+            # a plain F_dr lives in slot 0; keep slot 1 equal so files and reprs stay tidy
+            new = new.at[index[0], 1].set(value)
+        return eqx.tree_at(where, self, new)
+
+    def replace(self, **changes: Any) -> Scene:
+        """A copy with static structure fields (depth, spp) or parts replaced."""
+        return dataclasses.replace(self, **changes)
+
+    def paths(self) -> list[str]:
+        """Every parameter path this scene has, in a stable order."""
+        out = []
+        for name in self.materials.names:
+            out += [f"materials.{name}.{f}" for f in MATERIAL_FIELDS]
+        for i in range(self.lights.color.shape[0]):
+            out += [f"lights.{i}.color", f"lights.{i}.position"]
+        out += ["ambient.color", "medium.eta", "medium.T", "background"]
+        for i, (kind, _) in enumerate(self.objects):
+            fields = ("center", "radius") if kind == "sphere" else ("point", "normal")
+            out += [f"objects.{i}.{f}" for f in fields]
+        for cam in self.cameras:
+            out += [f"cameras.{cam.name}.{f}" for f in ("eye", "look_at", "up", "fov")]
+        return out
+
+
+def _material_field(field: str):
+    return _MATERIAL_WHERE[field]
+
+
+_MATERIAL_WHERE = {f: (lambda s, f=f: getattr(s.materials, f)) for f in MATERIAL_FIELDS}
+_STATIC_WHERE = {
+    "light.color": lambda s: s.lights.color,
+    "light.position": lambda s: s.lights.position,
+    "ambient": lambda s: s.ambient,
+    "medium.eta": lambda s: s.medium.eta,
+    "medium.T": lambda s: s.medium.T,
+    "background": lambda s: s.background,
+    "sphere.center": lambda s: s.spheres.center,
+    "sphere.radius": lambda s: s.spheres.radius,
+    "plane.point": lambda s: s.planes.point,
+    "plane.normal": lambda s: s.planes.normal,
+}
+
+
+def _camera_where(i: int, field: str):
+    return lambda s: getattr(s.cameras[i], field)
+
+
+def _locate(scene: Scene, path: str):
+    """(where, index): ``where(scene)[index]`` is the value at ``path``."""
+    parts = path.split(".")
+    head = parts[0]
+    if head == "materials" and len(parts) == 3:
+        name, field = parts[1], parts[2]
+        if field not in MATERIAL_FIELDS:
+            raise SceneError(f"{path}: unknown material field {field!r} "
+                             f"(known: {', '.join(MATERIAL_FIELDS)})")
+        m = scene.materials.index(name)
+        if field == "F_dr":
+            return _MATERIAL_WHERE[field], ((m,) if scene.materials.checker[m] else (m, 0))
+        return _MATERIAL_WHERE[field], (m,)
+    if head == "lights" and len(parts) == 3 and parts[2] in ("color", "position"):
+        i = _parse_index(path, parts[1], scene.lights.color.shape[0])
+        return _STATIC_WHERE[f"light.{parts[2]}"], (i,)
+    if path in ("ambient.color", "ambient"):
+        return _STATIC_WHERE["ambient"], ()
+    if path in ("medium.eta", "medium.T"):
+        return _STATIC_WHERE[path], ()
+    if path in ("background", "render.background"):
+        return _STATIC_WHERE["background"], ()
+    if head == "objects" and len(parts) == 3:
+        i = _parse_index(path, parts[1], len(scene.objects))
+        kind, k = scene.objects[i]
+        fields = ("center", "radius") if kind == "sphere" else ("point", "normal")
+        if parts[2] not in fields:
+            raise SceneError(f"{path}: a {kind} has fields {', '.join(fields)}")
+        return _STATIC_WHERE[f"{kind}.{parts[2]}"], (k,)
+    if head == "cameras" and len(parts) == 3 and parts[2] in ("eye", "look_at", "up", "fov"):
+        i = scene.camera_index(parts[1] if not parts[1].isdigit() else int(parts[1]))
+        return _camera_where(i, parts[2]), ()
+    raise SceneError(
+        f"unknown parameter path {path!r}: expected materials.NAME.FIELD, lights.I.color, "
+        "lights.I.position, ambient.color, medium.eta, medium.T, background, "
+        "objects.I.FIELD or cameras.NAME.FIELD"
+    )
+
+
+def _parse_index(path: str, text: str, count: int) -> int:
+    if not text.isdigit() or int(text) >= count:
+        raise SceneError(f"{path}: index {text!r} is not in 0..{count - 1}")
+    return int(text)
+
+
+# --------------------------------------------------------------------------- building
+
+
+def _colour(value: Any, C: int, what: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full((C,), float(arr))
+    if arr.shape != (C,):
+        raise SceneError(f"{what}: expected a colour of length {C}, got shape {arr.shape}")
+    return arr
+
+
+def make_camera(
+    eye: Sequence[float],
+    look_at: Sequence[float],
+    fov: float,
+    width: int,
+    height: int,
+    *,
+    up: Sequence[float] = (0.0, 1.0, 0.0),
+    name: str = "default",
+) -> Camera:
+    """A :class:`Camera` from plain numbers."""
+    return Camera(
+        eye=_array(eye), look_at=_array(look_at), up=_array(up), fov=_array(fov),
+        width=int(width), height=int(height), name=name,
+    )
+
+
+def make_scene(
+    *,
+    cameras: Camera | Sequence[Camera],
+    materials: dict[str, dict[str, Any]],
+    objects: Sequence[dict[str, Any]],
+    lights: Sequence[dict[str, Any]] = (),
+    ambient: Any = 0.0,
+    background: Any = 0.0,
+    medium_eta: float = 1.0,
+    medium_T: Any = 1.0,
+    depth: int = 3,
+    spp: int = 1,
+    n_channels: int = 3,
+) -> Scene:
+    """Build a :class:`Scene` in Python, without a file.
+
+    ``materials`` maps a name to SPEC.md §3 fields (every one optional; ``F_dr`` may be
+    ``{"checker": {"colors": [a, b], "size": s}}``; ``fresnel`` is ``"constant"`` or
+    ``"dielectric"``). ``objects`` are dicts with ``type`` ``"sphere"`` (``center``,
+    ``radius``) or ``"plane"`` (``point``, ``normal``) and ``material``. ``lights``
+    are dicts with ``position`` (x, y, z, w) and ``color``. Colours may be scalars,
+    broadcast to ``n_channels``.
+    """
+    C = int(n_channels)
+    if isinstance(cameras, Camera):
+        cameras = (cameras,)
+    names = tuple(materials)
+    cols: dict[str, list] = {f: [] for f in MATERIAL_FIELDS}
+    checker_size, checker, dielectric = [], [], []
+    for name in names:
+        spec = {**MATERIAL_DEFAULTS, **materials[name]}
+        for f in MATERIAL_SCALARS:
+            cols[f].append(float(spec[f]))
+        f_dr = spec["F_dr"]
+        if isinstance(f_dr, dict):
+            colors = f_dr["checker"]["colors"]
+            cols["F_dr"].append([_colour(c, C, f"materials.{name}.F_dr") for c in colors])
+            checker_size.append(float(f_dr["checker"]["size"]))
+            checker.append(True)
+        else:
+            c = _colour(f_dr, C, f"materials.{name}.F_dr")
+            cols["F_dr"].append([c, c])
+            checker_size.append(1.0)
+            checker.append(False)
+        for f in ("F_sr", "F_st", "T"):
+            cols[f].append(_colour(spec[f], C, f"materials.{name}.{f}"))
+        mode = spec.get("fresnel", "constant")
+        if mode not in ("constant", "dielectric"):
+            raise SceneError(f"materials.{name}.fresnel: unknown mode {mode!r}")
+        dielectric.append(mode == "dielectric")
+
+    def mat_index(obj, i):
+        try:
+            return names.index(obj["material"])
+        except ValueError:
+            raise SceneError(
+                f"objects.{i}.material: unknown material {obj['material']!r}"
+            ) from None
+
+    sph_c, sph_r, sph_m, pl_p, pl_n, pl_m, order = [], [], [], [], [], [], []
+    for i, obj in enumerate(objects):
+        if obj["type"] == "sphere":
+            order.append(("sphere", len(sph_r)))
+            sph_c.append(obj["center"])
+            sph_r.append(obj["radius"])
+            sph_m.append(mat_index(obj, i))
+        elif obj["type"] == "plane":
+            order.append(("plane", len(pl_m)))
+            pl_p.append(obj["point"])
+            pl_n.append(obj["normal"])
+            pl_m.append(mat_index(obj, i))
+        else:
+            raise SceneError(f"objects.{i}.type: unknown object type {obj['type']!r}")
+
+    M = len(names)
+    light_pos = np.asarray([lt["position"] for lt in lights], dtype=float).reshape(-1, 4)
+    light_col = np.asarray(
+        [_colour(lt["color"], C, f"lights.{i}.color") for i, lt in enumerate(lights)], dtype=float
+    ).reshape(-1, C)
+    return Scene(
+        cameras=tuple(cameras),
+        lights=Lights(position=_array(light_pos), color=_array(light_col)),
+        materials=Materials(
+            **{f: _array(np.asarray(cols[f], dtype=float).reshape(M)) for f in MATERIAL_SCALARS},
+            F_dr=_array(np.asarray(cols["F_dr"], dtype=float).reshape(M, 2, C)),
+            checker_size=_array(np.asarray(checker_size, dtype=float).reshape(M)),
+            **{f: _array(np.asarray(cols[f], dtype=float).reshape(M, C))
+               for f in ("F_sr", "F_st", "T")},
+            names=names,
+            checker=tuple(checker),
+            dielectric=tuple(dielectric),
+        ),
+        spheres=Spheres(
+            center=_array(np.asarray(sph_c, dtype=float).reshape(-1, 3)),
+            radius=_array(np.asarray(sph_r, dtype=float).reshape(-1)),
+            material=tuple(sph_m),
+        ),
+        planes=Planes(
+            point=_array(np.asarray(pl_p, dtype=float).reshape(-1, 3)),
+            normal=_array(np.asarray(pl_n, dtype=float).reshape(-1, 3)),
+            material=tuple(pl_m),
+        ),
+        medium=Medium(eta=_array(float(medium_eta)), T=_array(_colour(medium_T, C, "medium.T"))),
+        ambient=_array(_colour(ambient, C, "ambient.color")),
+        background=_array(_colour(background, C, "render.background")),
+        depth=int(depth),
+        spp=int(spp),
+        objects=tuple(order),
+    )

@@ -1,0 +1,43 @@
+"""Shared fixtures. The suite renders in float32 (the default users get); tests that
+compare with finite differences switch to float64 with ``jax.enable_x64(True)``."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+# Subprocesses (CLI tests) and this process share compiled programs on disk.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/diffhall-jax-cache")
+
+import diffhall as dh  # noqa: E402
+
+
+def small_scene(width: int = 16, height: int = 16, depth: int = 2) -> dh.Scene:
+    """A diffuse sphere, a glass sphere and a checker floor under one point light."""
+    return dh.make_scene(
+        cameras=dh.make_camera([0.0, 1.0, 6.0], [0.0, 0.0, 0.0], 40.0, width, height),
+        materials={
+            "red": dict(k_dr=0.7, k_sr=0.3, n=20.0, F_dr=[0.9, 0.2, 0.1]),
+            "glass": dict(k_dr=0.05, k_sr=0.1, k_st=0.85, n=50.0, n_t=50.0, eta=1.52,
+                          T=[0.9, 0.95, 0.9]),
+            "floor": dict(k_dr=0.8, F_dr={"checker": {"colors": [[0.9, 0.9, 0.9],
+                                                                [0.2, 0.2, 0.2]],
+                                                     "size": 0.7}}),
+        },
+        objects=[
+            dict(type="sphere", center=[-0.8, 0.0, 0.0], radius=0.8, material="red"),
+            dict(type="sphere", center=[0.9, 0.0, 0.5], radius=0.7, material="glass"),
+            dict(type="plane", point=[0.0, -1.05, 0.0], normal=[0.0, 1.0, 0.0],
+                 material="floor"),
+        ],
+        lights=[dict(position=[4.0, 5.0, 5.0, 1.0], color=[1.0, 1.0, 1.0])],
+        ambient=0.1,
+        background=[0.05, 0.05, 0.1],
+        depth=depth,
+    )
+
+
+@pytest.fixture(scope="session")
+def scene() -> dh.Scene:
+    return small_scene()
