@@ -1,5 +1,6 @@
 """diffhall: a differentiable renderer of the Hall illumination model, in JAX."""
 
+from .display import diverging, image_grid, show, show_derivative, tonemap
 from .render import DEFAULT_TILE_SIZE, render, render_terms
 from .scene import (
     Camera,
@@ -26,8 +27,13 @@ __all__ = [
     "SceneError",
     "Spheres",
     "TERMS",
+    "diverging",
+    "image_grid",
     "make_camera",
     "make_scene",
     "render",
     "render_terms",
+    "show",
+    "show_derivative",
+    "tonemap",
 ]
