@@ -1,9 +1,11 @@
 """diffhall: a differentiable renderer of the Hall illumination model, in JAX."""
 
 from .display import diverging, image_grid, show, show_derivative, tonemap
+from .io import ETA_NAMES, dumps_scene, load_scene, loads_scene, save_scene
 from .render import DEFAULT_TILE_SIZE, render, render_terms
 from .scene import (
     Camera,
+    InputError,
     Lights,
     Materials,
     Medium,
@@ -19,6 +21,8 @@ from .trace import TERMS
 __all__ = [
     "Camera",
     "DEFAULT_TILE_SIZE",
+    "ETA_NAMES",
+    "InputError",
     "Lights",
     "Materials",
     "Medium",
@@ -28,11 +32,15 @@ __all__ = [
     "Spheres",
     "TERMS",
     "diverging",
+    "dumps_scene",
     "image_grid",
+    "load_scene",
+    "loads_scene",
     "make_camera",
     "make_scene",
     "render",
     "render_terms",
+    "save_scene",
     "show",
     "show_derivative",
     "tonemap",

@@ -20,7 +20,15 @@ import numpy as np
 from jaxtyping import Array, Float
 
 
-class SceneError(ValueError):
+class InputError(ValueError):
+    """Bad input from a user (a file, an image, a command-line argument).
+
+    The message names what is wrong and where; the command line reports it with
+    exit status 2 and no traceback.
+    """
+
+
+class SceneError(InputError):
     """Bad scene input: the message names what is wrong and where."""
 
 

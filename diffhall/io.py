@@ -1,0 +1,680 @@
+"""Scene files (SPEC.md §3): TOML in, a validated :class:`~diffhall.Scene` out, and back.
+
+Every refusal is a :class:`~diffhall.SceneError` whose message reads
+``FILE:LINE: KEY: what was expected, got what`` (``LINE`` where it can be found),
+so that a user can go straight to the mistake. Nothing is built until the whole
+file has been checked.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import re
+import tempfile
+import tomllib
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from .scene import (
+    MATERIAL_COLOURS,
+    MATERIAL_FIELDS,
+    MATERIAL_SCALARS,
+    InputError,
+    Scene,
+    SceneError,
+    make_camera,
+    make_scene,
+)
+
+ETA_NAMES: dict[str, float] = {
+    "vacuum": 1.0,
+    "air": 1.00029,
+    "water": 1.33,
+    "glass": 1.52,
+    "salt": 1.54,
+    "sapphire": 1.77,
+    "diamond": 2.417,
+}
+"""Named refractive indices that ``eta`` may be given as (SPEC.md §3)."""
+
+FRESNEL_MODES = ("constant", "dielectric")
+OBJECT_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal")}
+
+_TOP_KEYS = ("render", "camera", "cameras", "ambient", "medium", "lights", "materials",
+             "objects")
+_CAMERA_KEYS = ("eye", "look_at", "up", "fov", "width", "height")
+_LARGEST_INT = 2**31 - 1  # sizes, depth and spp beyond this are typos, not scenes
+
+Path_ = tuple[str | int, ...]
+
+
+# ------------------------------------------------------------------------ public API
+
+
+def load_scene(source: str | os.PathLike | Mapping[str, Any]) -> Scene:
+    """A scene from a TOML file (a path) or from the dict that ``tomllib`` would give.
+
+    Raises :class:`~diffhall.SceneError` naming the file, key, line and what was
+    expected for anything SPEC.md §3 refuses. Floats are JAX's default dtype
+    (float64 under ``jax_enable_x64``). For TOML text, use :func:`loads_scene`.
+    """
+    if isinstance(source, Mapping):
+        return _Reader("<dict>", None).scene(source)
+    path = Path(source)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise SceneError(f"{path}: no such scene file") from None
+    except IsADirectoryError:
+        raise SceneError(f"{path}: is a folder, expected a scene file (.toml)") from None
+    except OSError as err:
+        raise SceneError(f"{path}: cannot read the scene file ({err.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise SceneError(
+            f"{path}: not a TOML scene file (not UTF-8 text at byte {err.start})"
+        ) from None
+    return loads_scene(text, filename=str(path))
+
+
+def loads_scene(text: str, *, filename: str = "<string>") -> Scene:
+    """A scene from TOML text; ``filename`` is the name its error messages use."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        message = str(err)
+        where = re.search(r"\(at line (\d+), column (\d+)\)", message)
+        if where:
+            message = message[: where.start()].strip()
+            raise SceneError(
+                f"{filename}:{where[1]}:{where[2]}: TOML syntax error: {message}"
+            ) from None
+        raise SceneError(f"{filename}: TOML syntax error: {message}") from None
+    return _Reader(filename, _key_lines(text)).scene(data)
+
+
+def dumps_scene(scene: Scene) -> str:
+    """The TOML text of ``scene``; :func:`loads_scene` reads it back to the same scene."""
+    return _write_toml(scene)
+
+
+def save_scene(scene: Scene, path: str | os.PathLike) -> None:
+    """Write ``scene`` as a TOML file that :func:`load_scene` reads back to the same scene.
+
+    The text is checked by loading it before anything is written (a scene whose
+    values a file may not hold, e.g. k_dr = 1.2 after an unconstrained edit, is
+    refused with :class:`~diffhall.SceneError`); the file is written whole or not at all.
+    """
+    text = dumps_scene(scene)
+    try:
+        loads_scene(text, filename=str(path))
+    except SceneError as err:
+        raise SceneError(f"not saving {path}: {err}") from None
+    atomic_write(path, text.encode("utf-8"))
+
+
+# --------------------------------------------------------------------- atomic writes
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary path in ``path``'s folder that becomes ``path`` if the block succeeds.
+
+    A rename within one folder is atomic, so readers see the old file or the new
+    one, never part of one; on any error the temporary file is removed and an
+    existing ``path`` is left as it was.
+    """
+    path = Path(path)
+    folder = path.parent
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, expected a file name to write")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
+                                   dir=folder)
+    except FileNotFoundError:
+        raise InputError(f"cannot write {path}: the folder {folder} does not exist") from None
+    except NotADirectoryError:
+        raise InputError(f"cannot write {path}: {folder} is not a folder") from None
+    except PermissionError:
+        raise InputError(f"cannot write {path}: no permission to write in {folder}") from None
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        # mkstemp makes the file private (0600); give it the mode a plain open() would
+        try:
+            mode = path.stat().st_mode & 0o777
+        except FileNotFoundError:
+            mode = 0o666 & ~_umask()
+        os.chmod(tmp_path, mode)
+        os.replace(tmp_path, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        raise
+
+
+def atomic_write(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# --------------------------------------------------------------------- line numbers
+
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_\-.\"' ]+?)\s*\]\]?\s*(#.*)?$")
+_KEY = re.compile(r"^\s*([A-Za-z0-9_\-.\"' ]+?)\s*=")
+_KEY_PART = re.compile(r"\"((?:[^\"\\]|\\.)*)\"|'([^']*)'|([A-Za-z0-9_\-]+)")
+
+
+def _split_key(text: str) -> tuple[str, ...]:
+    return tuple(m[1] if m[1] is not None else m[2] if m[2] is not None else m[3]
+                 for m in _KEY_PART.finditer(text))
+
+
+def _bracket_depth(line: str) -> int:
+    """Net open brackets on a line, ignoring strings and comments."""
+    depth, quote = 0, None
+    for ch in line:
+        if quote:
+            if ch == quote:
+                quote = None
+        elif ch in "\"'":
+            quote = ch
+        elif ch == "#":
+            break
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+    return depth
+
+
+def _key_lines(text: str) -> dict[Path_, int]:
+    """The line (1-based) where each table or key of a TOML text is written.
+
+    tomllib gives values, not positions; this reads the common layouts of a scene
+    file (tables, arrays of tables, ``key = value``) well enough to point at a line.
+    Keys it cannot place (inside inline tables) fall back to the enclosing key.
+    """
+    lines: dict[Path_, int] = {}
+    counts: dict[Path_, int] = {}
+    prefix: Path_ = ()
+    depth = 0
+    for number, line in enumerate(text.splitlines(), start=1):
+        if depth > 0:  # inside a value that spans lines
+            depth += _bracket_depth(line)
+            continue
+        header = _HEADER.match(line)
+        if header:
+            name = _split_key(header[2])
+            if header[1] == "[[":
+                index = counts.get(name, 0)
+                counts[name] = index + 1
+                prefix = (*name, index)
+            else:
+                prefix = name
+            for k in range(1, len(prefix) + 1):
+                lines.setdefault(prefix[:k], number)
+            continue
+        key = _KEY.match(line)
+        if key:
+            full = (*prefix, *_split_key(key[1]))
+            for k in range(len(prefix) + 1, len(full) + 1):
+                lines.setdefault(full[:k], number)
+            depth = _bracket_depth(line[key.end():])
+    return lines
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _describe(value: Any) -> str:
+    """A value as the user wrote it, shortened for a message."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        text = repr(value)
+    elif isinstance(value, Mapping):
+        text = "a table"
+    else:
+        text = repr(value) if not isinstance(value, list | tuple) else str(list(value))
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+        value, bool | np.bool_
+    )
+
+
+def _is_list(value: Any) -> bool:
+    return isinstance(value, list | tuple)
+
+
+class _Reader:
+    """Checks one scene's data, key by key, and builds the Scene."""
+
+    def __init__(self, filename: str, lines: dict[Path_, int] | None):
+        self.filename = filename
+        self.lines = lines or {}
+        self.dtype = jnp.result_type(float)
+        self.finfo = np.finfo(self.dtype)
+        self.C: int | None = None  # the colour length, set by the first colour read
+        self.C_from: str = ""
+
+    # ---- errors
+
+    def error(self, path: Path_, message: str) -> SceneError:
+        key = ".".join(str(p) for p in path)
+        line = next((self.lines[path[:k]] for k in range(len(path), 0, -1)
+                     if path[:k] in self.lines), None)
+        where = f"{self.filename}:{line}" if line is not None else self.filename
+        return SceneError(f"{where}: {key}: {message}" if key else f"{where}: {message}")
+
+    def table(self, value: Any, path: Path_, allowed: tuple[str, ...]) -> Mapping[str, Any]:
+        if not isinstance(value, Mapping):
+            raise self.error(path, f"expected a table, got {_describe(value)}")
+        for key in value:
+            if not isinstance(key, str) or key not in allowed:
+                raise self.error(
+                    (*path, key),
+                    f"unknown key {str(key)!r} (expected one of: {', '.join(allowed)})",
+                )
+        return value
+
+    def required(self, table: Mapping[str, Any], path: Path_, key: str, what: str) -> Any:
+        if key not in table:
+            raise self.error((*path, key), f"missing: expected {what}")
+        return table[key]
+
+    # ---- values
+
+    def number(self, value: Any, path: Path_, *, low: float | None = None,
+               low_open: bool = False, high: float | None = None, what: str = "") -> float:
+        expected = what or _range_text(low, low_open, high)
+        if not _is_number(value):
+            raise self.error(path, f"expected {expected}, got {_describe(value)}")
+        try:
+            x = float(value)
+        except OverflowError:
+            x = math.inf
+        if not math.isfinite(x) or abs(x) > self.finfo.max:
+            raise self.error(
+                path, f"expected a finite number ({self.dtype.name}), got {_describe(value)}"
+            )
+        x = float(np.asarray(x, dtype=self.dtype))
+        if (low is not None and (x < low or (low_open and x == low))) or (
+            high is not None and x > high
+        ):
+            raise self.error(path, f"expected {expected}, got {_describe(value)}")
+        return x
+
+    def integer(self, value: Any, path: Path_, *, low: int) -> int:
+        if not isinstance(value, int | np.integer) or isinstance(value, bool | np.bool_):
+            raise self.error(path, f"expected an integer >= {low}, got {_describe(value)}")
+        if not low <= value <= _LARGEST_INT:
+            raise self.error(
+                path, f"expected an integer in {low}..{_LARGEST_INT}, got {_describe(value)}"
+            )
+        return int(value)
+
+    def vector(self, value: Any, path: Path_, length: int = 3) -> list[float]:
+        if not _is_list(value) or len(value) != length:
+            raise self.error(
+                path, f"expected a list of {length} numbers, got {_describe(value)}"
+            )
+        return [self.number(v, (*path, i), what="a number") for i, v in enumerate(value)]
+
+    def colour(self, value: Any, path: Path_) -> float | list[float]:
+        """A colour: a list of C numbers >= 0, or one number for a grey."""
+        if _is_number(value):
+            return self.number(value, path, low=0.0, what="a colour (numbers >= 0)")
+        if not _is_list(value) or not value:
+            raise self.error(path, f"expected a colour (a list of numbers >= 0), "
+                                   f"got {_describe(value)}")
+        key = ".".join(str(p) for p in path)
+        if self.C is None:
+            self.C, self.C_from = len(value), key
+        elif len(value) != self.C:
+            raise self.error(
+                path,
+                f"expected a colour of length {self.C} (every colour in a scene has the "
+                f"length of the first one, {self.C_from}), got length {len(value)}",
+            )
+        return [self.number(v, (*path, i), low=0.0, what="a colour channel >= 0")
+                for i, v in enumerate(value)]
+
+    def eta(self, value: Any, path: Path_) -> float:
+        names = ", ".join(ETA_NAMES)
+        if isinstance(value, str):
+            if value not in ETA_NAMES:
+                raise self.error(path, f"unknown refractive index name {value!r} "
+                                       f"(expected a number > 0 or one of: {names})")
+            return ETA_NAMES[value]
+        return self.number(value, path, low=0.0, low_open=True,
+                           what=f"a number > 0 or one of: {names}")
+
+    def name(self, value: Any, path: Path_, what: str, *, digits: bool = True) -> str:
+        if not isinstance(value, str) or not value:
+            raise self.error(path, f"expected {what} (a non-empty string), "
+                                   f"got {_describe(value)}")
+        if "." in value or (not digits and value.isdigit()):
+            rule = "contain '.'" if digits else "contain '.' or be all digits"
+            raise self.error(path, f"{what} {value!r} may not {rule} (parameter paths "
+                                   "such as materials.NAME.eta are split at '.')")
+        return value
+
+    # ---- sections
+
+    def scene(self, data: Mapping[str, Any]) -> Scene:
+        data = self.table(data, (), _TOP_KEYS)
+        render = self.table(data.get("render", {}), ("render",), ("depth", "spp", "background"))
+        depth = self.integer(render.get("depth", 3), ("render", "depth"), low=0)
+        spp = self.integer(render.get("spp", 1), ("render", "spp"), low=1)
+        if math.isqrt(spp) ** 2 != spp:
+            raise self.error(("render", "spp"),
+                             f"expected a perfect square (1, 4, 9, 16, ...), got {spp}")
+        background = self.colour(render.get("background", 0.0), ("render", "background"))
+
+        cameras = self.cameras(data)
+
+        ambient_table = self.table(data.get("ambient", {}), ("ambient",), ("color",))
+        ambient = self.colour(ambient_table.get("color", 0.0), ("ambient", "color"))
+        medium = self.table(data.get("medium", {}), ("medium",), ("eta", "T"))
+        medium_eta = self.eta(medium.get("eta", 1.0), ("medium", "eta"))
+        medium_T = self.colour(medium.get("T", 1.0), ("medium", "T"))
+
+        lights = self.lights(data.get("lights", []))
+        materials = self.materials(data.get("materials", {}))
+        objects = self.objects(data.get("objects", []), materials)
+
+        try:
+            return make_scene(
+                cameras=cameras, materials=materials, objects=objects, lights=lights,
+                ambient=ambient, background=background, medium_eta=medium_eta,
+                medium_T=medium_T, depth=depth, spp=spp,
+                n_channels=self.C if self.C is not None else 3,
+            )
+        except SceneError as err:  # checked above; kept so nothing escapes unnamed
+            raise SceneError(f"{self.filename}: {err}") from None
+
+    def cameras(self, data: Mapping[str, Any]) -> list:
+        if "camera" in data and "cameras" in data:
+            raise self.error(("cameras",), "give either one [camera] table or "
+                                           "[[cameras]] entries, not both")
+        if "camera" in data:
+            return [self.camera(data["camera"], ("camera",), "default")]
+        if "cameras" not in data:
+            raise self.error((), "the scene has no camera: expected a [camera] table "
+                                 "or [[cameras]] entries with a unique name each")
+        entries = data["cameras"]
+        if not _is_list(entries) or not entries:
+            raise self.error(("cameras",), f"expected one or more [[cameras]] tables, "
+                                           f"got {_describe(entries)}")
+        out, seen = [], set()
+        for i, entry in enumerate(entries):
+            path = ("cameras", i)
+            if not isinstance(entry, Mapping):
+                raise self.error(path, f"expected a table, got {_describe(entry)}")
+            name = self.name(self.required(entry, path, "name", "a unique camera name"),
+                             (*path, "name"), "a camera name", digits=False)
+            if name in seen:
+                raise self.error((*path, "name"), f"camera name {name!r} is used twice; "
+                                                  "expected a unique name")
+            seen.add(name)
+            out.append(self.camera(entry, path, name, allow_name=True))
+        return out
+
+    def camera(self, value: Any, path: Path_, name: str, *, allow_name: bool = False):
+        keys = (*_CAMERA_KEYS, "name") if allow_name else _CAMERA_KEYS
+        cam = self.table(value, path, keys)
+        eye = self.vector(self.required(cam, path, "eye", "a list of 3 numbers"),
+                          (*path, "eye"))
+        look_at = self.vector(self.required(cam, path, "look_at", "a list of 3 numbers"),
+                              (*path, "look_at"))
+        up = self.vector(cam.get("up", [0.0, 1.0, 0.0]), (*path, "up"))
+        fov = self.number(self.required(cam, path, "fov", "the vertical field of view"),
+                          (*path, "fov"), what="a field of view in degrees, 0 < fov < 180")
+        if not 0.0 < fov < 180.0:
+            raise self.error((*path, "fov"),
+                             f"expected a field of view in degrees, 0 < fov < 180, got {fov}")
+        width = self.integer(self.required(cam, path, "width", "an integer >= 1"),
+                             (*path, "width"), low=1)
+        height = self.integer(self.required(cam, path, "height", "an integer >= 1"),
+                              (*path, "height"), low=1)
+        forward = np.subtract(look_at, eye)
+        if not np.any(forward):
+            raise self.error((*path, "look_at"), "equals eye: expected a point the camera "
+                                                 "looks at, away from eye")
+        f_len, up_len = np.linalg.norm(forward), np.linalg.norm(up)
+        if up_len == 0 or np.linalg.norm(np.cross(forward, up)) <= 1e-6 * f_len * up_len:
+            raise self.error((*path, "up"), f"{up} is parallel to the view direction "
+                                            "(look_at - eye): expected a direction across it")
+        return make_camera(eye, look_at, fov, width, height, up=up, name=name)
+
+    def lights(self, entries: Any) -> list[dict[str, Any]]:
+        if not _is_list(entries):
+            raise self.error(("lights",), f"expected [[lights]] tables, got "
+                                          f"{_describe(entries)}")
+        out = []
+        for i, entry in enumerate(entries):
+            path = ("lights", i)
+            light = self.table(entry, path, ("position", "color"))
+            position = self.vector(
+                self.required(light, path, "position", "a list (x, y, z, w) with w 0 or 1"),
+                (*path, "position"), length=4,
+            )
+            if position[3] not in (0.0, 1.0):
+                raise self.error((*path, "position"), f"w = {position[3]}: expected w = 1 "
+                                 "(a point light) or w = 0 (a directional light)")
+            if position[3] == 0.0 and not any(position[:3]):
+                raise self.error((*path, "position"), "a directional light (w = 0) needs "
+                                                      "a non-zero direction (x, y, z)")
+            color = self.colour(light.get("color", 1.0), (*path, "color"))
+            out.append(dict(position=position, color=color))
+        return out
+
+    def materials(self, value: Any) -> dict[str, dict[str, Any]]:
+        if not isinstance(value, Mapping):
+            raise self.error(("materials",), f"expected [materials.NAME] tables, got "
+                                             f"{_describe(value)}")
+        out = {}
+        for name, spec in value.items():
+            path: Path_ = ("materials", name)
+            self.name(name, path, "a material name")
+            spec = self.table(spec, path, (*MATERIAL_FIELDS, "fresnel"))
+            mat: dict[str, Any] = {}
+            for f in ("k_dr", "k_sr", "k_st"):
+                if f in spec:
+                    mat[f] = self.number(spec[f], (*path, f), low=0.0, high=1.0)
+            for f in ("n", "n_t"):
+                if f in spec:
+                    mat[f] = self.number(spec[f], (*path, f), low=0.0)
+            if "eta" in spec:
+                mat["eta"] = self.eta(spec["eta"], (*path, "eta"))
+            if "F_dr" in spec:
+                mat["F_dr"] = self.f_dr(spec["F_dr"], (*path, "F_dr"))
+            for f in ("F_sr", "F_st", "T"):
+                if f in spec:
+                    mat[f] = self.colour(spec[f], (*path, f))
+            if "fresnel" in spec:
+                mode = spec["fresnel"]
+                if mode not in FRESNEL_MODES:
+                    raise self.error((*path, "fresnel"), f"unknown fresnel mode "
+                                     f"{_describe(mode)} (expected 'constant' or 'dielectric')")
+                mat["fresnel"] = mode
+            out[name] = mat
+        return out
+
+    def f_dr(self, value: Any, path: Path_) -> Any:
+        if not isinstance(value, Mapping):
+            return self.colour(value, path)
+        table = self.table(value, path, ("checker",))
+        checker_path = (*path, "checker")
+        checker = self.table(self.required(table, path, "checker", "{ colors, size }"),
+                             checker_path, ("colors", "size"))
+        colors = self.required(checker, checker_path, "colors", "a list of two colours")
+        if not _is_list(colors) or len(colors) != 2:
+            raise self.error((*checker_path, "colors"),
+                             f"expected a list of two colours, got {_describe(colors)}")
+        colors = [self.colour(c, (*checker_path, "colors", i)) for i, c in enumerate(colors)]
+        size = self.number(self.required(checker, checker_path, "size", "a cell size > 0"),
+                           (*checker_path, "size"), low=0.0, low_open=True)
+        return {"checker": {"colors": colors, "size": size}}
+
+    def objects(self, entries: Any, materials: Mapping[str, Any]) -> list[dict[str, Any]]:
+        if not _is_list(entries):
+            raise self.error(("objects",), f"expected [[objects]] tables, got "
+                                           f"{_describe(entries)}")
+        known = ", ".join(materials) or "none defined"
+        out = []
+        for i, entry in enumerate(entries):
+            path = ("objects", i)
+            if not isinstance(entry, Mapping):
+                raise self.error(path, f"expected a table, got {_describe(entry)}")
+            kind = self.required(entry, path, "type", "'sphere' or 'plane'")
+            if kind not in OBJECT_FIELDS:
+                raise self.error((*path, "type"), f"unknown object type {_describe(kind)} "
+                                                  "(expected 'sphere' or 'plane')")
+            self.table(entry, path, ("type", "material", *OBJECT_FIELDS[kind]))
+            material = self.required(entry, path, "material",
+                                     f"the name of a [materials.NAME] table (known: {known})")
+            if not isinstance(material, str) or material not in materials:
+                raise self.error((*path, "material"), f"unknown material "
+                                 f"{_describe(material)} (known: {known})")
+            obj: dict[str, Any] = dict(type=kind, material=material)
+            if kind == "sphere":
+                obj["center"] = self.vector(self.required(entry, path, "center",
+                                                          "a list of 3 numbers"),
+                                            (*path, "center"))
+                obj["radius"] = self.number(self.required(entry, path, "radius",
+                                                          "a number > 0"),
+                                            (*path, "radius"), low=0.0, low_open=True)
+            else:
+                obj["point"] = self.vector(self.required(entry, path, "point",
+                                                         "a list of 3 numbers"),
+                                           (*path, "point"))
+                normal = self.vector(self.required(entry, path, "normal",
+                                                   "a non-zero list of 3 numbers"),
+                                     (*path, "normal"))
+                if not any(normal):
+                    raise self.error((*path, "normal"), "is zero: expected a non-zero "
+                                                        "direction (the plane's outside)")
+                obj["normal"] = normal
+            out.append(obj)
+        return out
+
+
+def _range_text(low: float | None, low_open: bool, high: float | None) -> str:
+    if low is not None and high is not None:
+        return f"a number in [{low:g}, {high:g}]"
+    if low is not None:
+        return f"a number {'>' if low_open else '>='} {low:g}"
+    return "a number"
+
+
+# --------------------------------------------------------------------------- writing
+
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+def _string(text: str) -> str:
+    # a JSON string is a valid TOML basic string (same escapes, \\uXXXX included)
+    return json.dumps(text, ensure_ascii=False)
+
+
+def _key(name: str) -> str:
+    return name if _BARE_KEY.match(name) else _string(name)
+
+
+def _float(x: Any) -> str:
+    """The shortest decimal that reads back to exactly ``x`` in ``x``'s own dtype."""
+    x = np.asarray(x)
+    text = str(x[()])
+    if np.asarray(float(text), dtype=x.dtype) != x:  # never seen; kept as a guarantee
+        text = repr(float(x))
+    if not any(c in text for c in ".eEn"):
+        text += ".0"
+    return text
+
+
+def _floats(values: Any) -> str:
+    values = np.asarray(values)
+    if values.ndim == 0:
+        return _float(values)
+    return "[" + ", ".join(_floats(v) for v in values) + "]"
+
+
+def _write_toml(scene: Scene) -> str:
+    out = ["# diffhall scene (SPEC.md §3), written by diffhall.save_scene", ""]
+    out += ["[render]", f"depth = {scene.depth}", f"spp = {scene.spp}",
+            f"background = {_floats(scene.background)}", ""]
+    single = len(scene.cameras) == 1 and scene.cameras[0].name == "default"
+    for cam in scene.cameras:
+        out.append("[camera]" if single else "[[cameras]]")
+        if not single:
+            out.append(f"name = {_string(cam.name)}")
+        out += [f"eye = {_floats(cam.eye)}", f"look_at = {_floats(cam.look_at)}",
+                f"up = {_floats(cam.up)}", f"fov = {_float(cam.fov)}",
+                f"width = {cam.width}", f"height = {cam.height}", ""]
+    out += ["[ambient]", f"color = {_floats(scene.ambient)}", ""]
+    out += ["[medium]", f"eta = {_float(scene.medium.eta)}",
+            f"T = {_floats(scene.medium.T)}", ""]
+    for position, color in zip(np.asarray(scene.lights.position),
+                               np.asarray(scene.lights.color), strict=True):
+        out += ["[[lights]]", f"position = {_floats(position)}",
+                f"color = {_floats(color)}", ""]
+    m = scene.materials
+    for i, name in enumerate(m.names):
+        out.append(f"[materials.{_key(name)}]")
+        for f in MATERIAL_SCALARS:
+            out.append(f"{f} = {_float(getattr(m, f)[i])}")
+        if m.checker[i]:
+            out.append(f"F_dr = {{ checker = {{ colors = {_floats(m.F_dr[i])}, "
+                       f"size = {_float(m.checker_size[i])} }} }}")
+        else:
+            out.append(f"F_dr = {_floats(m.F_dr[i, 0])}")
+        for f in MATERIAL_COLOURS[1:]:
+            out.append(f"{f} = {_floats(getattr(m, f)[i])}")
+        out += [f"fresnel = \"{'dielectric' if m.dielectric[i] else 'constant'}\"", ""]
+    for kind, k in scene.objects:
+        out += ["[[objects]]", f'type = "{kind}"']
+        if kind == "sphere":
+            out += [f"center = {_floats(scene.spheres.center[k])}",
+                    f"radius = {_float(scene.spheres.radius[k])}",
+                    f"material = {_string(m.names[scene.spheres.material[k]])}"]
+        else:
+            out += [f"point = {_floats(scene.planes.point[k])}",
+                    f"normal = {_floats(scene.planes.normal[k])}",
+                    f"material = {_string(m.names[scene.planes.material[k]])}"]
+        out.append("")
+    return "\n".join(out)
+
+
+__all__ = [
+    "ETA_NAMES",
+    "atomic_path",
+    "atomic_write",
+    "dumps_scene",
+    "load_scene",
+    "loads_scene",
+    "save_scene",
+]
