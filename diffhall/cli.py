@@ -1,0 +1,232 @@
+"""The ``diffhall`` command line (SPEC.md §4): ``render`` here; ``fit`` and ``demo``
+come from ``fitting.cli`` when it is installed.
+
+Exit status 0 on success, 2 for bad input (a one-line message on stderr, no
+traceback), 1 for anything else (also one line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.metadata
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+
+PROG = "diffhall"
+
+_DESCRIPTION = """\
+A differentiable ray tracer of the Hall illumination model.
+
+Scenes are TOML files (see SPEC.md §3 and the examples in data/scenes/).
+Images are written by extension: .png (sRGB, 8-bit), .exr or .npy (linear float32).
+"""
+
+_EPILOG = """\
+examples:
+  diffhall render data/scenes/still_life.toml -o still_life.png
+  diffhall render data/scenes/bench.toml -o bench.exr --width 64 --height 64 --depth 1
+
+exit status: 0 success, 2 bad input (message on stderr), 1 any other failure.
+run 'diffhall COMMAND --help' for a command's options.
+"""
+
+_RENDER_DESCRIPTION = """\
+Render a scene file to an image.
+
+The image is linear radiance; .png files are sRGB-encoded and clamped to [0, 1],
+.exr and .npy files keep the full range in float32. The output is written whole
+or not at all: a failed run leaves an existing file untouched. Options override
+the scene file's camera size, samples per pixel and ray-tree depth.
+"""
+
+_RENDER_EPILOG = """\
+examples:
+  diffhall render data/scenes/mirror_checker.toml -o mirror.png
+  diffhall render scene.toml -o closeup.exr --camera closeup --spp 4
+  diffhall render scene.toml -o preview.png --width 64 --height 48 --depth 1
+"""
+
+
+def _at_least(low: int, what: str) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
+        return value
+
+    return parse
+
+
+def _perfect_square(text: str) -> int:
+    value = _at_least(1, "a perfect square >= 1 (1, 4, 9, ...)")(text)
+    if math.isqrt(value) ** 2 != value:
+        raise argparse.ArgumentTypeError(
+            f"expected a perfect square (1, 4, 9, 16, ...), got {value}"
+        )
+    return value
+
+
+def _add_render(subparsers) -> None:
+    p = subparsers.add_parser(
+        "render", help="render a scene file to an image",
+        description=_RENDER_DESCRIPTION, epilog=_RENDER_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("scene", metavar="SCENE.toml", help="the scene file")
+    p.add_argument("-o", "--output", metavar="OUT", required=True,
+                   help="the image to write: OUT.png, OUT.exr or OUT.npy")
+    p.add_argument("--camera", metavar="NAME",
+                   help="the camera to render, by name (default: the file's first camera)")
+    p.add_argument("--width", metavar="W", type=_at_least(1, "an integer >= 1"),
+                   help="image width in pixels (default: the camera's)")
+    p.add_argument("--height", metavar="H", type=_at_least(1, "an integer >= 1"),
+                   help="image height in pixels (default: the camera's)")
+    p.add_argument("--spp", metavar="S", type=_perfect_square,
+                   help="samples per pixel, a perfect square (default: the file's [render] spp)")
+    p.add_argument("--depth", metavar="D", type=_at_least(0, "an integer >= 0"),
+                   help="ray-tree depth; 0 renders the local terms only "
+                        "(default: the file's [render] depth)")
+    p.set_defaults(func=render_command)
+
+
+def _progress(width: int, height: int) -> Callable[[int, int], None]:
+    """Tiles done, on one self-overwriting stderr line."""
+    start = time.perf_counter()
+
+    def show(done, total) -> None:
+        done, total = int(done), int(total)
+        if total <= 1:
+            return
+        elapsed = time.perf_counter() - start
+        end = "\n" if done >= total else ""
+        sys.stderr.write(f"\rrendering {width}x{height}: tile {done}/{total} "
+                         f"({elapsed:.1f} s){end}")
+        sys.stderr.flush()
+
+    return show
+
+
+def render_command(args: argparse.Namespace) -> int:
+    """``diffhall render``: load, override, check the output path, render, save."""
+    import numpy as np
+
+    from .images import check_image_path, save_image
+    from .io import load_scene
+    from .render import render
+    from .scene import InputError, SceneError
+
+    scene = load_scene(args.scene)
+    if args.camera is None:
+        index = 0
+    else:
+        try:
+            index = scene.camera_index(args.camera)
+        except SceneError:
+            known = ", ".join(c.name for c in scene.cameras)
+            raise InputError(f"--camera: {args.scene} has no camera {args.camera!r} "
+                             f"(known: {known})") from None
+    camera = scene.cameras[index]
+    changes = {k: v for k, v in (("width", args.width), ("height", args.height))
+               if v is not None}
+    if changes:
+        camera = dataclasses.replace(camera, **changes)
+        cameras = list(scene.cameras)
+        cameras[index] = camera
+        scene = scene.replace(cameras=tuple(cameras))
+    if args.spp is not None:
+        scene = scene.replace(spp=args.spp)
+    if args.depth is not None:
+        scene = scene.replace(depth=args.depth)
+    output = check_image_path(args.output, scene.n_channels)
+
+    progress = _progress(camera.width, camera.height) if sys.stderr.isatty() else None
+    image = np.asarray(render(scene, index, progress=progress))
+    save_image(output, image)
+    if sys.stderr.isatty():
+        print(f"wrote {output} ({camera.width}x{camera.height}, C = {scene.n_channels})",
+              file=sys.stderr)
+    return 0
+
+
+def _unavailable(name: str, reason: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        print(f"{PROG} {name}: not available ({reason})", file=sys.stderr)
+        return 1
+
+    return run
+
+
+def _add_fitting(subparsers) -> None:
+    """``fit`` and ``demo`` from ``fitting.cli``; placeholders that say why if it fails."""
+    try:
+        from fitting import cli as fitting_cli
+
+        fitting_cli.add_commands(subparsers)
+    except (ImportError, AttributeError) as err:
+        reason = _one_line(err) or type(err).__name__
+        for name in ("fit", "demo"):
+            p = subparsers.add_parser(name, help=f"(not available: {reason})", add_help=False)
+            p.add_argument("rest", nargs=argparse.REMAINDER)
+            p.set_defaults(func=_unavailable(name, reason))
+
+
+def build_parser(*, with_fitting: bool = True) -> argparse.ArgumentParser:
+    """The ``diffhall`` argument parser."""
+    try:
+        version = importlib.metadata.version("diffhall")
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree
+        version = "unknown version"
+    parser = argparse.ArgumentParser(
+        prog=PROG, description=_DESCRIPTION, epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {version}")
+    subparsers = parser.add_subparsers(title="commands", metavar="COMMAND")
+    _add_render(subparsers)
+    if with_fitting:
+        _add_fitting(subparsers)
+    return parser
+
+
+def _one_line(err: BaseException) -> str:
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return lines[0] if lines else ""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # `render` needs nothing from fitting: skip importing it (and optimistix)
+    parser = build_parser(with_fitting=not (argv and argv[0] == "render"))
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # argparse has printed usage and the error (or --help)
+        return exit_.code if isinstance(exit_.code, int) else 0
+    func = getattr(args, "func", None)
+    if func is None:
+        parser.print_help(sys.stderr)
+        return 2
+
+    from .scene import InputError
+
+    try:
+        return int(func(args) or 0)
+    except InputError as err:
+        print(f"{PROG}: {_one_line(err)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:
+        print(f"{PROG}: error: {type(err).__name__}: {_one_line(err)}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
