@@ -1,6 +1,8 @@
 """diffhall: a differentiable renderer of the Hall illumination model, in JAX."""
 
+from .derivatives import derivative_image
 from .display import diverging, image_grid, show, show_derivative, tonemap
+from .images import load_image, save_image, srgb_decode, srgb_encode
 from .io import ETA_NAMES, dumps_scene, load_scene, loads_scene, save_scene
 from .render import DEFAULT_TILE_SIZE, render, render_terms
 from .scene import (
@@ -31,17 +33,22 @@ __all__ = [
     "SceneError",
     "Spheres",
     "TERMS",
+    "derivative_image",
     "diverging",
     "dumps_scene",
     "image_grid",
+    "load_image",
     "load_scene",
     "loads_scene",
     "make_camera",
     "make_scene",
     "render",
     "render_terms",
+    "save_image",
     "save_scene",
     "show",
     "show_derivative",
+    "srgb_decode",
+    "srgb_encode",
     "tonemap",
 ]
