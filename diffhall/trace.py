@@ -1,12 +1,11 @@
-"""The Hall ray tree, traced level by level (SPEC.md §1).
+"""The Hall ray tree (SPEC.md §1), traced node by node in one ``lax.scan``.
 
-Level k holds 2^k rays per primary ray, pixel-major: ray j of level k spawns the
-reflected ray 2j and the transmitted ray 2j + 1 of level k + 1. All levels are
-traced top-down (hits and local terms); then the colours are combined bottom-up,
-I = local + reflection from surfaces + transmission from surfaces, exactly as
-the model's recursion writes them. The tree is full and its shape static:
-a ray that is not spawned (a miss above it, total internal reflection) is
-traced anyway and weighted 0.
+The tree is full and its shape static: node q (breadth-first, root 0) spawns its
+reflected child 2q + 1 and its transmitted child 2q + 2; each step of the scan
+traces one node for every ray of the batch. A ray that is not spawned (a miss
+above it, total internal reflection) is traced anyway and weighted 0. Colours are
+accumulated top-down, each ray carrying its weight in the pixel (see
+:func:`trace`), so no level's hits need to be kept for a bottom-up pass.
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ from jaxtyping import Array, Float
 
 from . import hall
 from .intersect import Geometry, crossings, nearest_hit, offset_origin
-from .safe import dot, reflect, refract, safe_normalize
+from .safe import dot, reflect, refract, safe_norm, safe_normalize
 from .scene import Scene
 
 TERMS = (
@@ -133,63 +132,118 @@ def surface_at(scene: Scene, geom: Geometry, table: Array, o: Array, d: Array) -
     )
 
 
+def light_directions(scene: Scene, P: Float[Array, "N 3"]) -> tuple[Array, Array]:
+    """L_j and the distance to light j from every hit: (N, L, 3) and (N, L), inf if directional."""
+    pos = scene.lights.position
+    w = jax.lax.stop_gradient(pos[:, 3])  # structure (0 or 1), not a parameter
+    to_light = pos[None, :, :3] - w[None, :, None] * P[:, None, :]
+    L = safe_normalize(to_light)
+    # only compared with crossing distances, never differentiated
+    dist = jax.lax.stop_gradient(jnp.where(w > 0.5, safe_norm(to_light)[..., 0], jnp.inf))
+    return L, dist
+
+
 def shadow_factor(
     geom: Geometry, k_st_F_st: Float[Array, "O C"], P: Array, N: Array, L: Array,
     dist: Array,
 ) -> Array:
-    """S_j: the product of k_st F_st over every crossing strictly between P and the light."""
+    """S_j: the product of k_st F_st over every crossing strictly between P and the light.
+
+    ``P``, ``N`` (..., 3), ``L`` (..., 3) and ``dist`` (...) broadcast against each
+    other; all lights' shadow rays are tested in one batch. Returns (..., C).
+    """
     o = offset_origin(P, N, L)
-    S = jnp.ones((P.shape[0], k_st_F_st.shape[-1]), dtype=P.dtype)
-    for j, masks in enumerate(crossings(geom, o, L, dist)):
+    shape = jnp.broadcast_shapes(o.shape, L.shape)
+    o = jnp.broadcast_to(o, shape).reshape(-1, 3)
+    dist = jnp.broadcast_to(dist, shape[:-1]).reshape(-1)
+    S = jnp.ones((o.shape[0], k_st_F_st.shape[-1]), dtype=o.dtype)
+    # an unrolled product of a handful of factors fuses into one kernel, unlike prod()
+    for j, masks in enumerate(crossings(geom, o, jnp.broadcast_to(L, shape).reshape(-1, 3),
+                                        dist)):
         for crossed in masks:
             S = S * jnp.where(crossed[:, None], k_st_F_st[j], 1.0)
-    return S
+    return S.reshape(*shape[:-1], -1)
 
 
 def local_terms(scene: Scene, geom: Geometry, table: Array, s: Surface) -> dict[str, Array]:
-    """The four local terms at each hit, summed over lights; 0 where the ray missed."""
+    """The four local terms at each hit, summed over lights; 0 where the ray missed.
+
+    All lights are shaded at once on a light axis: (N, 1, ·) surface values against
+    (N, L, ·) light values, summed over L.
+    """
     C = scene.n_channels
     k_st_F_st = table[:, 2:3] * _split_row(table, C)["F_st"]
     beta = s.eta_far / s.eta_near
+    L, dist = light_directions(scene, s.P)
+    e = lambda x: x[:, None, :]  # noqa: E731 (a per-ray value on the light axis)
+    N, V = e(s.N), e(s.V)
+    S = shadow_factor(geom, k_st_F_st, e(s.P), N, L, dist)
+    I_l = scene.lights.color[None]
     out = {
         "ambient": hall.ambient(s.k_dr, scene.ambient, s.F_dr),
-        "diffuse": 0.0,
-        "specular_reflection": 0.0,
-        "specular_transmission": 0.0,
+        "diffuse": hall.diffuse(e(s.k_dr), I_l, e(s.F_dr), S, N, L).sum(axis=1),
+        "specular_reflection": hall.specular_reflection(
+            e(s.k_sr), I_l, e(s.F_sr), S, N, L, V, e(s.n)).sum(axis=1),
+        "specular_transmission": hall.specular_transmission(
+            e(s.k_st), I_l, e(s.F_st), S, N, L, V, e(s.n_t), e(beta)).sum(axis=1),
     }
-    for j in range(scene.lights.color.shape[0]):
-        pos = scene.lights.position[j]
-        w = jax.lax.stop_gradient(pos[3])  # structure (0 or 1), not a parameter
-        to_light = pos[:3] - w * s.P
-        L = safe_normalize(to_light)
-        dist = jnp.where(w > 0.5, jnp.sqrt(jnp.maximum(dot(to_light, to_light)[:, 0], 0.0)),
-                         jnp.inf)
-        dist = jax.lax.stop_gradient(dist)  # only compared, never differentiated
-        S = shadow_factor(geom, k_st_F_st, s.P, s.N, L, dist)
-        I_l = scene.lights.color[j]
-        out["diffuse"] += hall.diffuse(s.k_dr, I_l, s.F_dr, S, s.N, L)
-        out["specular_reflection"] += hall.specular_reflection(
-            s.k_sr, I_l, s.F_sr, S, s.N, L, s.V, s.n)
-        out["specular_transmission"] += hall.specular_transmission(
-            s.k_st, I_l, s.F_st, S, s.N, L, s.V, s.n_t, beta)
     hit = s.hit[:, None]
     return {k: jnp.where(hit, jnp.broadcast_to(v, (s.P.shape[0], C)), 0.0)
             for k, v in out.items()}
 
 
-def spawn(s: Surface) -> tuple[Array, Array, Array]:
-    """Children of each ray, interleaved (reflected, transmitted): origins, dirs, TIR mask."""
+def spawn(s: Surface) -> tuple[Array, Array, Array, Array, Array]:
+    """Each ray's children: reflected origin and direction, transmitted origin and
+    direction, and whether the transmitted ray exists (False under TIR)."""
     R = reflect(s.V, s.N)
     eta_r = s.eta_near / s.eta_far
     T_dir, exists = refract(s.V, s.N, eta_r)
-    o_r = offset_origin(s.P, s.N, s.N)
-    o_t = offset_origin(s.P, s.N, -s.N)
-    origins = jnp.stack([o_r, o_t], axis=1).reshape(-1, 3)
-    dirs = jnp.stack([R, T_dir], axis=1).reshape(-1, 3)
-    return origins, dirs, exists
+    return (offset_origin(s.P, s.N, s.N), R, offset_origin(s.P, s.N, -s.N), T_dir,
+            exists)
 
 
 # ------------------------------------------------------------------------ the tree
+
+
+def _child_records(s: Surface, beta: Array) -> tuple[dict[str, Array], dict[str, Array]]:
+    """What a ray hands to its reflected and its transmitted child: the child's ray and
+    the parent's side of its "from surfaces" term, ``beta`` being the parent's weight
+    in the pixel (0 where the parent missed: it spawns nothing)."""
+    o_r, d_r, o_t, d_t, exists = spawn(s)
+    beta = jnp.where(s.hit[:, None], beta, 0.0)
+    reflected = dict(o=o_r, d=d_r, beta=beta, k=s.k_sr, F=s.F_sr, T=s.T_near,
+                     exists=jnp.ones_like(s.k_sr))
+    transmitted = dict(o=o_t, d=d_t, beta=beta, k=s.k_st, F=s.F_st, T=s.T_far,
+                       exists=exists[:, None].astype(s.k_st.dtype))
+    return reflected, transmitted
+
+
+_OWN_TERMS = ("ambient", "diffuse", "specular_reflection", "specular_transmission",
+              "background")
+
+
+def _tree_schedule(depth: int) -> dict[str, np.ndarray]:
+    """Per node q of the full tree (breadth-first; children 2q+1 reflected, 2q+2
+    transmitted): its kind, where its children's records go (a dummy slot for a
+    leaf's), and ``to_term[q]``, the (TERMS + background, own terms) matrix that adds
+    its own colour to the first-hit terms: the root's terms are themselves, every other
+    node's whole colour goes to the "from surfaces" term of its subtree."""
+    n_nodes = 2 ** (depth + 1) - 1
+    kind = np.zeros(n_nodes, dtype=int)  # 0 root, 1 reflected, 2 transmitted child
+    side = np.zeros(n_nodes, dtype=int)  # the subtree's first-hit term (4 or 5)
+    # rows: TERMS then "background"; the root's own colour is its first-hit split
+    to_term = np.zeros((n_nodes, len(TERMS) + 1, len(_OWN_TERMS)))
+    to_term[0, [0, 1, 2, 3, 6], :] = np.eye(len(_OWN_TERMS))
+    slots = np.full((n_nodes, 2), n_nodes)
+    for q in range(1, n_nodes):
+        parent = (q - 1) // 2
+        kind[q] = 1 + (q - 1) % 2
+        side[q] = 3 + kind[q] if parent == 0 else side[parent]
+        to_term[q, side[q], :] = 1.0
+    for q in range(n_nodes):
+        if 2 * q + 2 < n_nodes:
+            slots[q] = (2 * q + 1, 2 * q + 2)
+    return dict(node=np.arange(n_nodes), kind=kind, slots=slots, to_term=to_term)
 
 
 def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[str, Array]:
@@ -197,41 +251,54 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
 
     Returns the six ``TERMS`` plus ``"background"`` (the background colour where the
     ray itself hit nothing); they sum to the colour I along each ray. Shapes (N, C).
+
+    The model's recursion I = local + k_sr F_sr I_sr T_near^dist_r + k_st F_st I_st
+    T_far^dist_t is linear in I_sr and I_st, so it is evaluated top-down: every ray of
+    the tree carries its weight beta in the pixel (the product of the "from surfaces"
+    factors above it) and adds beta (local + background) to the first-hit term of its
+    subtree. One ``lax.scan`` step traces one node of the tree for all N rays, so the
+    compiled program holds the tree's body once, whatever the depth.
     """
     geom = Geometry(scene.spheres.center, scene.spheres.radius,
                     scene.planes.point, scene.planes.normal)
     table = object_table(scene)
-    levels: list[tuple[Surface, dict[str, Array], Array | None]] = []
-    for level in range(scene.depth + 1):
-        s = surface_at(scene, geom, table, o, d)
-        local = local_terms(scene, geom, table, s)
-        exists = None
-        if level < scene.depth:
-            o, d, exists = spawn(s)
-        levels.append((s, local, exists))
+    dtype = o.dtype
+    C = scene.n_channels
+    n = o.shape[0]
+    schedule = _tree_schedule(scene.depth)
+    n_nodes = len(schedule["node"])
+    one = jnp.ones((n, 1), dtype)
+    root = dict(o=o, d=d, beta=jnp.ones((n, C), dtype), k=one, F=jnp.ones((n, C), dtype),
+                T=jnp.ones((n, C), dtype), exists=one)
+    # node q's record sits in slot q; a leaf's children go to the dummy slot n_nodes
+    records = jax.tree.map(
+        lambda x: jnp.zeros((n_nodes + 1, *x.shape), dtype).at[0].set(x), root)
 
-    background = scene.background
-    I_child = None
-    terms = {}
-    for level in reversed(range(scene.depth + 1)):
-        s, local, exists = levels[level]
-        hit = s.hit[:, None]
-        terms = dict(local)
-        if I_child is None:
-            terms["reflection_from_surfaces"] = jnp.zeros_like(local["ambient"])
-            terms["transmission_from_surfaces"] = jnp.zeros_like(local["ambient"])
-        else:
-            child, below = I_child, levels[level + 1][0]
-            I_sr, I_st = child[0::2], child[1::2]
-            dist_r, dist_t = below.t[0::2, None], below.t[1::2, None]
-            hit_r, hit_t = below.hit[0::2, None], below.hit[1::2, None]
-            terms["reflection_from_surfaces"] = jnp.where(
-                hit, hall.specular_reflection_from_surfaces(
-                    s.k_sr, s.F_sr, I_sr, s.T_near, dist_r, hit_r), 0.0)
-            terms["transmission_from_surfaces"] = jnp.where(
-                hit, hall.specular_transmission_from_surfaces(
-                    s.k_st, s.F_st, I_st, s.T_far, dist_t, hit_t, exists[:, None]), 0.0)
-        terms["background"] = jnp.where(hit, 0.0, jnp.broadcast_to(background, hit.shape[:1]
-                                                                    + background.shape))
-        I_child = sum(terms[k] for k in (*TERMS, "background"))
-    return terms
+    def step(carry, xs):
+        records, terms = carry
+        r = jax.tree.map(lambda x: x[xs["node"]], records)
+        s = surface_at(scene, geom, table, r["o"], r["d"])
+        hit, dist = s.hit[:, None], s.t[:, None]
+        # the weight in the pixel: the parent's "from surfaces" factor times its weight
+        beta = jnp.select(
+            [xs["kind"] == 1, xs["kind"] == 2],
+            [hall.specular_reflection_from_surfaces(
+                r["k"], r["F"], r["beta"], r["T"], dist, hit),
+             hall.specular_transmission_from_surfaces(
+                 r["k"], r["F"], r["beta"], r["T"], dist, hit, r["exists"] > 0.5)],
+            r["beta"])
+        own = local_terms(scene, geom, table, s)
+        own["background"] = jnp.where(hit, 0.0, scene.background)
+        own = beta * jnp.stack([own[k] for k in _OWN_TERMS])
+        terms = terms + jnp.einsum("kj,jnc->knc", xs["to_term"], own)
+        reflected, transmitted = _child_records(s, beta)
+        records = jax.tree.map(
+            lambda buf, a, b: buf.at[xs["slots"][0]].set(a).at[xs["slots"][1]].set(b),
+            records, reflected, transmitted)
+        return (records, terms), None
+
+    xs = {k: jnp.asarray(v, dtype=dtype if k == "to_term" else None)
+          for k, v in schedule.items()}
+    terms = jnp.zeros((len(TERMS) + 1, n, C), dtype)
+    (_, terms), _ = jax.lax.scan(step, (records, terms), xs)
+    return dict(zip((*TERMS, "background"), terms))
