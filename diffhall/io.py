@@ -276,7 +276,7 @@ class _Reader:
         self.filename = filename
         self.lines = lines or {}
         self.dtype = jnp.result_type(float)
-        self.finfo = np.finfo(self.dtype)
+        self.largest = float(np.finfo(self.dtype).max)
         self.C: int | None = None  # the colour length, set by the first colour read
         self.C_from: str = ""
 
@@ -316,7 +316,7 @@ class _Reader:
             x = float(value)
         except OverflowError:
             x = math.inf
-        if not math.isfinite(x) or abs(x) > self.finfo.max:
+        if not math.isfinite(x) or abs(x) > self.largest:
             raise self.error(
                 path, f"expected a finite number ({self.dtype.name}), got {_describe(value)}"
             )
@@ -330,10 +330,10 @@ class _Reader:
     def integer(self, value: Any, path: Path_, *, low: int) -> int:
         if not isinstance(value, int | np.integer) or isinstance(value, bool | np.bool_):
             raise self.error(path, f"expected an integer >= {low}, got {_describe(value)}")
-        if not low <= value <= _LARGEST_INT:
-            raise self.error(
-                path, f"expected an integer in {low}..{_LARGEST_INT}, got {_describe(value)}"
-            )
+        if value < low:
+            raise self.error(path, f"expected an integer >= {low}, got {value}")
+        if value > _LARGEST_INT:
+            raise self.error(path, f"expected an integer <= {_LARGEST_INT}, got {value}")
         return int(value)
 
     def vector(self, value: Any, path: Path_, length: int = 3) -> list[float]:
@@ -460,12 +460,14 @@ class _Reader:
                              (*path, "width"), low=1)
         height = self.integer(self.required(cam, path, "height", "an integer >= 1"),
                               (*path, "height"), low=1)
-        forward = np.subtract(look_at, eye)
+        with np.errstate(over="ignore"):  # an overflow is reported below, by name
+            forward = np.subtract(look_at, eye, dtype=self.dtype)
         if not np.any(forward):
             raise self.error((*path, "look_at"), "equals eye: expected a point the camera "
                                                  "looks at, away from eye")
-        f_len, up_len = np.linalg.norm(forward), np.linalg.norm(up)
-        if up_len == 0 or np.linalg.norm(np.cross(forward, up)) <= 1e-6 * f_len * up_len:
+        if not np.all(np.isfinite(forward)):
+            raise self.error((*path, "look_at"), f"is too far from eye for {self.dtype.name}")
+        if not np.any(up) or _sine(forward, up) <= 1e-6:
             raise self.error((*path, "up"), f"{up} is parallel to the view direction "
                                             "(look_at - eye): expected a direction across it")
         return make_camera(eye, look_at, fov, width, height, up=up, name=name)
@@ -551,7 +553,7 @@ class _Reader:
             if not isinstance(entry, Mapping):
                 raise self.error(path, f"expected a table, got {_describe(entry)}")
             kind = self.required(entry, path, "type", "'sphere' or 'plane'")
-            if kind not in OBJECT_FIELDS:
+            if not isinstance(kind, str) or kind not in OBJECT_FIELDS:
                 raise self.error((*path, "type"), f"unknown object type {_describe(kind)} "
                                                   "(expected 'sphere' or 'plane')")
             self.table(entry, path, ("type", "material", *OBJECT_FIELDS[kind]))
@@ -581,6 +583,13 @@ class _Reader:
                 obj["normal"] = normal
             out.append(obj)
         return out
+
+
+def _sine(a: Any, b: Any) -> float:
+    """|sin| of the angle between two non-zero vectors, without overflow."""
+    a = np.asarray(a, dtype=np.float64) / np.max(np.abs(a))
+    b = np.asarray(b, dtype=np.float64) / np.max(np.abs(b))
+    return float(np.linalg.norm(np.cross(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
 def _range_text(low: float | None, low_open: bool, high: float | None) -> str:
