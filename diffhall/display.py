@@ -67,11 +67,18 @@ def tonemap(image: Any, *, exposure: float = 1.0, curve: str = "clip") -> np.nda
     return srgb_encode(arr)
 
 
-def derivative_scale(derivative: Any) -> float:
-    """The symmetric colour limit of a derivative image: its largest |value| (1 if all 0)."""
-    arr = _finite_array(derivative, "derivative_scale")
-    largest = float(np.max(np.abs(arr.mean(axis=-1)))) if arr.size else 0.0
-    return largest if largest > 0.0 else 1.0
+def derivative_scale(derivative: Any, *, quantile: float = 0.99) -> float:
+    """The symmetric colour limit of a derivative image (channels averaged).
+
+    The ``quantile`` of its non-zero |values|, so that a few extreme pixels (rays
+    refracted at grazing angles) do not wash out the rest; 1 if it is 0 everywhere.
+    ``quantile=1`` gives the largest |value|.
+    """
+    arr = np.abs(_finite_array(derivative, "derivative_scale").mean(axis=-1))
+    nonzero = arr[arr > 0]
+    if nonzero.size == 0:
+        return 1.0
+    return float(np.quantile(nonzero, quantile))
 
 
 def diverging(derivative: Any, *, scale: float | None = None) -> np.ndarray:
@@ -142,8 +149,8 @@ def show_derivative(
 ):
     """Show a derivative image dI/dp with the diverging map and a colour bar.
 
-    The channels are averaged; the limits are ±``scale`` (default: the largest
-    |value|), so white is exactly 0. Returns the matplotlib Figure.
+    The channels are averaged; the limits are ±``scale`` (default:
+    :func:`derivative_scale`), so white is exactly 0. Returns the matplotlib Figure.
     """
     fig, ax = _new_axes(ax, size)
     _draw_derivative(ax, derivative, title, scale, colorbar)

@@ -81,6 +81,16 @@ def test_diverging_is_white_at_zero_and_signed():
         dh.diverging(d, scale=0.0)
 
 
+def test_derivative_scale_ignores_a_few_extreme_pixels():
+    d = np.ones((10, 100))
+    d[0, 0] = -100.0
+    assert derivative_scale(d) == pytest.approx(1.0)
+    assert derivative_scale(d, quantile=1.0) == 100.0
+    d[5:] = 0.0  # zeros (pixels the parameter does not touch) do not lower the limit
+    assert derivative_scale(d) == pytest.approx(1.0)
+    assert derivative_scale(np.zeros((3, 3))) == 1.0
+
+
 def test_diverging_averages_channels():
     d = np.zeros((1, 1, 3))
     d[..., 0] = 3.0
