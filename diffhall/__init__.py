@@ -1,5 +1,6 @@
 """diffhall: a differentiable renderer of the Hall illumination model, in JAX."""
 
+from .derivatives import derivative_image
 from .display import diverging, image_grid, show, show_derivative, tonemap
 from .images import load_image, save_image, srgb_decode, srgb_encode
 from .io import ETA_NAMES, dumps_scene, load_scene, loads_scene, save_scene
@@ -32,6 +33,7 @@ __all__ = [
     "SceneError",
     "Spheres",
     "TERMS",
+    "derivative_image",
     "diverging",
     "dumps_scene",
     "image_grid",
