@@ -1,0 +1,383 @@
+"""``fit``: optimistix solvers on the residuals between renders and target images.
+
+``fn(y, args)`` takes ``y``, the unconstrained free parameters (a dict keyed by
+parameter name), and ``args = (scene, targets, theta0)``: the frozen scene, the
+target images and the start values. The solver runs in one compiled
+``lax.while_loop``, as optimistix's own ``least_squares`` does, with a host
+callback after each step for the progress bar and the loss history; everything
+static (which parameters, which cameras, the scene's structure) is part of the
+compiled program's key, every value is traced, so a second fit of a scene with the
+same structure and different values reuses the compiled solver.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax.flatten_util import ravel_pytree
+from jaxtyping import Array
+
+import diffhall as dh
+
+from . import _params
+from ._progress import default_progress, progress_bar
+from ._result import FitResult
+from ._uncertainty import Identifiability, identifiability, standard_errors
+
+SOLVERS = ("levenberg-marquardt", "gauss-newton", "dogleg", "bfgs")
+"""Solver names accepted by :func:`fit` (and ``diffhall fit --solver``)."""
+
+_LEAST_SQUARES_OPTIONS = {"jac": "fwd"}  # forward mode: p JVPs, p = a handful of parameters
+
+
+def make_solver(name: str, *, rtol: float, atol: float) -> Any:
+    """The optimistix solver called ``name`` (one of :data:`SOLVERS`)."""
+    if name == "levenberg-marquardt":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    if name == "gauss-newton":
+        return optx.GaussNewton(rtol=rtol, atol=atol)
+    if name == "dogleg":
+        return optx.Dogleg(rtol=rtol, atol=atol)
+    if name == "bfgs":
+        return optx.BFGS(rtol=rtol, atol=atol)
+    raise dh.InputError(f"unknown solver {name!r} (known: {', '.join(SOLVERS)})")
+
+
+class Residuals(eqx.Module):
+    """fn(y, args): the renders of every target view minus the targets, flattened."""
+
+    params: tuple[_params.Parameter, ...] = eqx.field(static=True)
+    cameras: tuple[int, ...] = eqx.field(static=True)  # camera index of each target
+
+    def scene(self, y: Mapping[str, Array], args: tuple) -> dh.Scene:
+        scene, _, theta0 = args
+        return _params.apply(scene, self.params, y, theta0)
+
+    def __call__(self, y: Mapping[str, Array], args: tuple) -> tuple[Array, None]:
+        _, targets, _ = args
+        scene = self.scene(y, args)
+        parts = [(dh.render(scene, cam) - target).ravel()
+                 for cam, target in zip(self.cameras, targets)]
+        return jnp.concatenate(parts), None
+
+
+class _HalfSumOfSquares(eqx.Module):
+    """The scalar 0.5 |r|^2 that minimisers (BFGS) see."""
+
+    residuals: Residuals
+
+    def __call__(self, y, args):
+        r, aux = self.residuals(y, args)
+        return 0.5 * jnp.sum(r**2), aux
+
+
+def _loss_of_state(state: Any, m: int) -> Array:
+    """The mean squared residual at the last accepted point, from the solver state."""
+    f_info = state.f_info
+    if hasattr(f_info, "residual"):
+        return jnp.mean(f_info.residual**2)
+    return 2.0 * f_info.f / m
+
+
+# The solve is compiled here rather than at the public entry point: ``fit`` itself
+# validates input and makes host-side decisions (which parameters the images
+# determine) between compiled pieces.
+@eqx.filter_jit
+def _solve(solver, fn, y0, args, max_steps, report):
+    """Run ``solver`` from ``y0`` for at most ``max_steps`` steps (optimistix's loop)."""
+    is_minimiser = isinstance(solver, optx.AbstractMinimiser)
+    objective = _HalfSumOfSquares(fn) if is_minimiser else fn
+    options = {} if is_minimiser else dict(_LEAST_SQUARES_OPTIONS)
+    tags = frozenset()
+    f_struct, aux_struct = jax.eval_shape(objective, y0, args)
+    m = jax.eval_shape(fn, y0, args)[0].shape[0]
+    state = solver.init(objective, y0, args, options, f_struct, aux_struct, tags)
+    terminate, result = solver.terminate(objective, y0, args, options, state, tags)
+    dynamic, static = eqx.partition(state, eqx.is_array)
+    dtype = jax.tree_util.tree_leaves(y0)[0].dtype
+    history = jnp.zeros((max_steps,), dtype)
+
+    def cond(carry):
+        _, step, _, terminate, result, _ = carry
+        return (step < max_steps) & ~terminate & (result == optx.RESULTS.successful)
+
+    def body(carry):
+        y, step, dynamic, _, _, history = carry
+        state = eqx.combine(static, dynamic)
+        y, state, _ = solver.step(objective, y, args, options, state, tags)
+        terminate, result = solver.terminate(objective, y, args, options, state, tags)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v))
+                                    for v in jax.tree_util.tree_leaves(y)]))
+        result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
+        loss = _loss_of_state(state, m)
+        if report is not None:
+            jax.debug.callback(report, step + 1, loss, ordered=True)
+        history = history.at[step].set(loss)
+        new_dynamic, _ = eqx.partition(state, eqx.is_array)
+        return y, step + 1, new_dynamic, terminate, result, history
+
+    carry = (y0, jnp.array(0), dynamic, terminate, result, history)
+    y, steps, dynamic, terminate, result, history = jax.lax.while_loop(cond, body, carry)
+    result = optx.RESULTS.where(
+        (result == optx.RESULTS.successful) & ~terminate,
+        optx.RESULTS.nonlinear_max_steps_reached,
+        result,
+    )
+    return y, steps, terminate, result, history
+
+
+@eqx.filter_jit
+def _jacobian(fn, y, args):
+    """The residuals and their Jacobian (m, p) with respect to the flat y (forward mode)."""
+    flat, unravel = ravel_pytree(y)
+    residual = lambda v: fn(unravel(v), args)[0]
+    return residual(flat), jax.jacfwd(residual)(flat)
+
+
+@eqx.filter_jit
+def _reported(params, scene, y, theta0):
+    """The reported values (flat, in path order) and their Jacobian with respect to y."""
+    flat, unravel = ravel_pytree(y)
+
+    def values(v):
+        out = _params.reported_values(scene, params, unravel(v), theta0)
+        return ravel_pytree(out)[0]
+
+    return values(flat), jax.jacfwd(values)(flat)
+
+
+# --------------------------------------------------------------------------- targets
+
+
+def _check_targets(
+    scene: dh.Scene, targets: Any
+) -> tuple[tuple[int, ...], tuple[Array, ...]]:
+    """(camera indices, images) from one image or a mapping camera name -> image."""
+    if isinstance(targets, Mapping):
+        items = list(targets.items())
+        if not items:
+            raise dh.InputError("targets: no target image given")
+    else:
+        items = [(None, targets)]
+    cameras, images = [], []
+    dtype = scene.ambient.dtype
+    for name, image in items:
+        index = scene.camera_index(name)  # SceneError naming an unknown camera
+        camera = scene.cameras[index]
+        label = f"target for camera {camera.name!r}"
+        try:
+            array = np.asarray(image, dtype=float)
+        except (TypeError, ValueError):
+            raise dh.InputError(f"{label}: expected an image array (H, W, C)") from None
+        if array.ndim == 2 and scene.n_channels == 1:
+            array = array[:, :, None]
+        expected = (camera.height, camera.width, scene.n_channels)
+        if array.shape != expected:
+            raise dh.InputError(
+                f"{label}: expected an image of shape {expected} (height, width, channels "
+                f"of the camera and scene), got shape {array.shape}"
+            )
+        if not np.all(np.isfinite(array)):
+            raise dh.InputError(f"{label}: the image has non-finite values (NaN or Inf)")
+        if index in cameras:
+            raise dh.InputError(f"{label}: given twice")
+        cameras.append(index)
+        images.append(jnp.asarray(array, dtype=dtype))
+    return tuple(cameras), tuple(images)
+
+
+# ------------------------------------------------------------------------------ fit
+
+
+def fit(
+    scene: dh.Scene,
+    targets: Any,
+    free: Sequence[str],
+    *,
+    solver: str = "levenberg-marquardt",
+    max_steps: int = 100,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+    progress: bool | None = None,
+) -> FitResult:
+    """Fit the parameters ``free`` of ``scene`` so that its renders match ``targets``.
+
+    ``targets`` is one image (H, W, C) for the scene's first camera, or a mapping
+    camera name -> image (the views are fitted jointly, their residuals concatenated).
+    ``free`` lists parameter paths (SPEC.md §4): ``materials.NAME.FIELD``,
+    ``lights.I.color``, ``ambient.color``, ``medium.T`` and any other path
+    ``scene.get`` knows. ``scene`` holds the start values. ``solver`` is one of
+    :data:`SOLVERS`; ``rtol``/``atol`` are optimistix's tolerances on the
+    unconstrained parameters and the residuals. ``progress`` shows a tqdm bar over
+    steps (default: on in a terminal or notebook).
+
+    Parameters the images do not determine at the start (their Jacobian columns are
+    zero, or a combination of them is) are held at their start values, named in
+    ``FitResult.undetermined`` and given no std_err.
+    Raises :class:`diffhall.InputError` (or its subclass :class:`diffhall.SceneError`)
+    for bad input.
+    """
+    if solver not in SOLVERS:
+        raise dh.InputError(f"unknown solver {solver!r} (known: {', '.join(SOLVERS)})")
+    if int(max_steps) < 1:
+        raise dh.InputError(f"max_steps: expected an integer >= 1, got {max_steps}")
+    max_steps = int(max_steps)
+    started = time.perf_counter()
+    cameras, images = _check_targets(scene, targets)
+    params = _params.build_parameters(scene, free)
+    theta0 = _params.start_values(scene, params)
+    args = (scene, images, theta0)
+    renders = jacobians = 0
+
+    # which coordinates the images determine, from the Jacobian at the start
+    fn = Residuals(params, cameras)
+    y0 = _params.initial_y(scene, params, theta0)
+    _, J0 = _jacobian(fn, y0, args)
+    renders, jacobians = renders + 1, jacobians + 1
+    start_check = identifiability(np.asarray(J0), _coordinate_index(params))
+    if start_check.frozen:
+        params = _params.with_fitted(params, start_check.keep(params))
+        fn = Residuals(params, cameras)
+        y0 = _params.initial_y(scene, params, theta0)
+
+    history: list[float] = []
+    if y0:
+        enabled = default_progress() if progress is None else bool(progress)
+        bar = progress_bar(total=max_steps, desc=f"fit ({solver})", enabled=enabled)
+
+        def report(step, loss):
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(loss):.3e}", refresh=False)
+
+        try:
+            y, steps, terminate, result, hist = _solve(
+                make_solver(solver, rtol=rtol, atol=atol), fn, y0, args, max_steps,
+                report if enabled else None,
+            )
+            steps = int(steps)
+        finally:
+            bar.close()
+        history = [float(v) for v in np.asarray(hist)[:steps]]
+        renders, jacobians = renders + steps, jacobians + steps
+        converged = bool(terminate) and result == optx.RESULTS.successful
+        message = optx.RESULTS[result] or "converged"
+    else:
+        y, steps, converged = y0, 0, True
+        message = "nothing to fit: the images determine none of the free parameters"
+
+    # uncertainty and identifiability at the solution
+    index = _coordinate_index(params)
+    if y:
+        residual, J = _jacobian(fn, y, args)
+        J = np.asarray(J)
+        end_check = identifiability(J, index)
+        jacobians += 1
+    else:
+        residual, J, end_check = fn(y, args)[0], None, Identifiability()
+    renders += 1
+    residual = np.asarray(residual)
+    values, G = _reported(params, scene, y, theta0)
+    std = standard_errors(residual, J, np.asarray(G), index, end_check)
+    result_values, result_std = _by_path(params, scene, values, std)
+    undetermined = []
+    for check in (start_check, end_check):
+        for path, flat in _undetermined_entries(params, check):
+            label = path if flat is None else _indexed(path, flat, result_std[path])
+            if label not in undetermined:
+                undetermined.append(label)
+            _blank(result_std, path, flat)
+    notes = _params.product_notes(params) + start_check.notes + [
+        f"{n} (at the solution: its value there is not reliable)" for n in end_check.notes]
+    return FitResult(
+        scene=fn.scene(y, args),
+        params=result_values,
+        std_err=result_std,
+        start={path: np.asarray(scene.get(path), dtype=float).tolist()
+               for p in params for path in p.paths},
+        loss=float(np.mean(residual**2)),
+        steps=int(steps),
+        converged=bool(converged),
+        solver=solver,
+        history=tuple(history),
+        undetermined=tuple(undetermined),
+        message=message,
+        notes=tuple(notes),
+        renders=renders,
+        jacobians=jacobians,
+        singular_values=tuple(end_check.singular_values),
+        wall_time=time.perf_counter() - started,
+    )
+
+
+def _coordinate_index(params: Sequence[_params.Parameter]) -> list[tuple[str, int, str]]:
+    """(parameter name, flat index, readable name) of each fitted coordinate, in y order."""
+    out = []
+    # y is a dict: ravel_pytree orders it by sorted key
+    for p in sorted(params, key=lambda p: p.name):
+        names = p.coordinate_names()
+        out += [(p.name, i, names[i] if len(names) > 1 else p.name) for i in p.fitted]
+    return out
+
+
+def _by_path(params, scene, values, std):
+    """Reported values and std_err by scene path, as floats or (nested) lists."""
+    shapes = {path: np.shape(scene.get(path)) for p in params for path in p.paths}
+    out_values, out_std, offset = {}, {}, 0
+    # ravel_pytree of a dict: keys in sorted order
+    for path in sorted(shapes):
+        size = int(np.prod(shapes[path], dtype=int))
+        out_values[path] = np.asarray(values[offset:offset + size], dtype=float).reshape(
+            shapes[path]).tolist()
+        out_std[path] = np.asarray(std[offset:offset + size], dtype=float).reshape(
+            shapes[path]).tolist()
+        offset += size
+    order = [path for p in params for path in p.paths]
+    return {k: out_values[k] for k in order}, {k: out_std[k] for k in order}
+
+
+def _undetermined_entries(params, check: Identifiability):
+    """(path, flat index or None for all of it) of each value ``check`` froze."""
+    by_name = {p.name: p for p in params}
+    frozen: dict[str, set[int]] = {}
+    for name, i, _ in check.frozen:
+        frozen.setdefault(name, set()).add(i)
+    for name, indices in frozen.items():
+        p = by_name[name]
+        whole = len(indices) == p.size
+        if p.is_product:
+            if whole:
+                yield p.paths[0], None
+                yield p.paths[1], None
+            else:
+                for i in sorted(indices):
+                    yield p.paths[1], i
+        elif whole or p.shape == ():
+            yield p.paths[0], None
+        else:
+            for i in sorted(indices):
+                yield p.paths[0], i
+
+
+def _indexed(path: str, flat: int, value: Any) -> str:
+    shape = np.shape(value)
+    return f"{path}[{', '.join(str(int(i)) for i in np.unravel_index(flat, shape))}]"
+
+
+def _blank(std: dict, path: str, flat: int | None) -> None:
+    """No std_err (None) where the images do not determine a value."""
+    if flat is None or not isinstance(std[path], list):
+        std[path] = None
+        return
+    shape = np.shape(std[path])
+    *outer, last = np.unravel_index(flat, shape)
+    target = std[path]
+    for j in outer:
+        target = target[int(j)]
+    target[int(last)] = None

@@ -1,0 +1,80 @@
+"""``FitResult``: what a fit found, how sure it is, and what the images do not say."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import equinox as eqx
+
+import diffhall as dh
+
+Value = float | list  # a scalar, or a colour / checker as (nested) lists
+
+
+class FitResult(eqx.Module):
+    """The outcome of :func:`fitting.fit`.
+
+    ``params`` and ``std_err`` map each freed scene path to its fitted value and
+    standard error (floats, or lists for colours); a std_err is ``None`` where the
+    images do not determine the value. Where both a k and its F were freed they are
+    reported with max(F) = 1 (a line in ``notes`` says so). ``loss`` is the mean
+    squared residual over every pixel and channel of every target; ``history`` the
+    loss after each solver step.
+    """
+
+    scene: dh.Scene  # the fitted scene
+    params: dict[str, Value]  # fitted value by path
+    std_err: dict[str, Value | None]  # standard error by path; None: undetermined
+    start: dict[str, Value]  # the start value by path
+    loss: float  # mean squared residual at the solution
+    steps: int  # solver steps taken
+    converged: bool  # the solver met its tolerances
+    solver: str  # the solver's name
+    history: tuple[float, ...]  # loss after each step
+    undetermined: tuple[str, ...]  # paths (or path[i]) the images do not determine
+    message: str  # the solver's own message (optimistix's result text)
+    notes: tuple[str, ...]  # the gauge of products, what was held and why
+    renders: int  # renders of every target view evaluated
+    jacobians: int  # Jacobians (or gradients, for BFGS) evaluated
+    singular_values: tuple[float, ...]  # of the scaled Jacobian at the solution
+    wall_time: float  # seconds, compiling included
+
+    def to_dict(self) -> dict[str, Any]:
+        """SPEC.md §4's RESULT.json as a dict, plus what the images do not determine."""
+        return {
+            "params": self.params,
+            "std_err": self.std_err,
+            "loss": self.loss,
+            "steps": self.steps,
+            "converged": self.converged,
+            "solver": self.solver,
+            "history": list(self.history),
+            "undetermined": list(self.undetermined),
+            "notes": list(self.notes),
+            "message": self.message,
+        }
+
+    def to_json(self) -> str:
+        """The text of RESULT.json (SPEC.md §4)."""
+        return json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
+
+    def summary(self) -> str:
+        """A few readable lines: each parameter with its std_err, then the notes."""
+        lines = [f"{self.solver}: {self.steps} steps, loss {self.loss:.4g}, "
+                 f"{'converged' if self.converged else 'NOT converged'} ({self.message})"]
+        for path, value in self.params.items():
+            std = self.std_err.get(path)
+            lines.append(f"  {path} = {_fmt(value)}  ± {_fmt(std)}")
+        for path in self.undetermined:
+            lines.append(f"  undetermined: {path}")
+        lines += [f"  note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "undetermined"
+    if isinstance(value, list):
+        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+    return f"{value:.6g}"
