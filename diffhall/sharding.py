@@ -1,0 +1,191 @@
+"""Scaling out with JAX's own machinery: a device mesh, the sharded tile axis, and
+``jax.distributed`` wiring for runs over several processes or hosts.
+
+The image's pixels are already cut into tiles (:mod:`diffhall.render`). With a
+``jax.sharding.Mesh`` the tile axis is split over all the mesh's devices with
+``jax.shard_map``: each device traces its own tiles one after another with the same
+per-tile function as the single-device path, and the image comes back as one global
+array sharded over the mesh. Nothing here assumes the CPU: the same code runs on
+GPUs, one process per host, after :func:`initialize_distributed`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .scene import InputError
+
+PIXEL_AXIS = "pixels"
+"""The name of the mesh axis that :func:`make_mesh` splits pixels over."""
+
+COORDINATOR_ENV = "JAX_COORDINATOR_ADDRESS"
+NUM_PROCESSES_ENV = "JAX_NUM_PROCESSES"
+PROCESS_ID_ENV = "JAX_PROCESS_ID"
+
+
+def make_mesh(devices: Sequence[jax.Device] | int | None = None) -> Mesh:
+    """A one-axis mesh (axis ``"pixels"``) over ``devices``.
+
+    ``devices`` is a list of devices, a count (the first that many of
+    ``jax.devices()``), or None for every device of every process. After
+    :func:`initialize_distributed`, ``jax.devices()`` holds the devices of all hosts.
+    """
+    available = jax.devices()
+    if devices is None:
+        chosen = list(available)
+    elif isinstance(devices, int):
+        if not 1 <= devices <= len(available):
+            raise InputError(f"devices: expected a count from 1 to {len(available)} "
+                             f"(the devices JAX sees), got {devices}")
+        chosen = list(available[:devices])
+    else:
+        chosen = list(devices)
+        if not chosen:
+            raise InputError("devices: expected at least one device, got none")
+    return Mesh(np.array(chosen, dtype=object), (PIXEL_AXIS,))
+
+
+def mesh_size(mesh: Mesh) -> int:
+    """The number of devices in ``mesh`` (over all its axes)."""
+    return int(math.prod(mesh.shape.values()))
+
+
+def sharded_tile_size(n_pixels: int, tile_size: int, mesh: Mesh) -> int:
+    """Pixels per tile when ``n_pixels`` are split over ``mesh``: at most ``tile_size``,
+    and small enough that every device gets at least one tile.
+
+    Tiles are made equal so that, where the device count allows it, the tiles cover
+    the image with no padding pixels and every device gets the same number of tiles.
+    """
+    n_devices = mesh_size(mesh)
+    tiles_per_device = -(-n_pixels // (n_devices * tile_size))
+    return max(1, -(-n_pixels // (n_devices * tiles_per_device)))
+
+
+def map_tiles(one_tile: Callable[[jax.Array], Any], n_tiles: int, mesh: Mesh) -> Any:
+    """``lax.map(one_tile, arange(n_tiles))``, with the tile axis split over ``mesh``.
+
+    Returns the per-tile outputs stacked along a leading tile axis of length
+    ``n_tiles`` rounded up to a multiple of the device count; the extra tiles index
+    past the image and wrap around (the caller crops them, as for padding pixels).
+    ``one_tile`` may close over traced values (the scene): ``shard_map`` passes them
+    to every device whole.
+    """
+    n_devices = mesh_size(mesh)
+    n_padded = -(-n_tiles // n_devices) * n_devices
+    tiles_spec = PartitionSpec(mesh.axis_names)
+
+    # check_vma=False: the tracer's scan carries start from constants that the
+    # varying-axis checker would want cast by hand inside trace.py; every device
+    # runs the same per-pixel code, and gradients of the replicated scene are
+    # summed over devices by shard_map's transpose either way (tested against the
+    # single-device gradient).
+    sharded = jax.shard_map(
+        lambda tiles: jax.lax.map(one_tile, tiles),
+        mesh=mesh, in_specs=tiles_spec, out_specs=tiles_spec, check_vma=False,
+    )
+    return sharded(jnp.arange(n_padded))
+
+
+def replicate(x: Any, mesh: Mesh) -> Any:
+    """``x`` (a pytree) with every array leaf replicated over ``mesh``: whole on every
+    device. Works inside jit (a sharding constraint) and on concrete arrays."""
+    sharding = NamedSharding(mesh, PartitionSpec())
+
+    return jax.tree.map(lambda leaf: jax.device_put(leaf, sharding), x)
+
+
+def to_host(x: jax.Array) -> np.ndarray:
+    """A (possibly multi-process) global array as one NumPy array on this process.
+
+    In a single process this is ``np.asarray``; across processes every process
+    gathers the shards it does not hold (a collective: call it on every process).
+    """
+    if getattr(x, "is_fully_addressable", True):
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+def _env_int(name: str) -> int | None:
+    text = os.environ.get(name)
+    if text is None or text.strip() == "":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise InputError(f"environment variable {name}: expected an integer, "
+                         f"got {text!r}") from None
+
+
+def distributed_settings(
+    coordinator_address: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+) -> dict[str, Any]:
+    """The arguments for ``jax.distributed.initialize``: each from its argument, else
+    its environment variable (``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``,
+    ``JAX_PROCESS_ID``), else left to JAX's cluster auto-detection (SLURM, Open MPI,
+    Kubernetes, Cloud TPU), which fills in whatever is still None.
+    """
+    if coordinator_address is None:
+        coordinator_address = os.environ.get(COORDINATOR_ENV) or None
+    if num_processes is None:
+        num_processes = _env_int(NUM_PROCESSES_ENV)
+    if process_id is None:
+        process_id = _env_int(PROCESS_ID_ENV)
+    if coordinator_address is not None:
+        host, sep, port = coordinator_address.rpartition(":")
+        if not sep or not host or not port.isdigit():
+            raise InputError(f"coordinator address: expected HOST:PORT, "
+                             f"got {coordinator_address!r}")
+    if num_processes is not None and num_processes < 1:
+        raise InputError(f"number of processes: expected an integer >= 1, got {num_processes}")
+    if process_id is not None:
+        if process_id < 0:
+            raise InputError(f"process id: expected an integer >= 0, got {process_id}")
+        if num_processes is not None and process_id >= num_processes:
+            raise InputError(f"process id: expected 0 to {num_processes - 1} "
+                             f"(the number of processes is {num_processes}), got {process_id}")
+    return dict(coordinator_address=coordinator_address, num_processes=num_processes,
+                process_id=process_id)
+
+
+def initialize_distributed(
+    coordinator_address: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    *,
+    initialization_timeout: int = 300,
+) -> None:
+    """Join this process to a multi-process JAX run (``jax.distributed.initialize``).
+
+    Call it on every process before any JAX computation; afterwards
+    ``jax.devices()`` lists the devices of all processes and :func:`make_mesh` spans
+    them. Arguments as in :func:`distributed_settings`. On CPU the processes
+    exchange data through JAX's CPU collectives (gloo by default).
+    """
+    settings = distributed_settings(coordinator_address, num_processes, process_id)
+    jax.distributed.initialize(**settings, initialization_timeout=initialization_timeout)
+
+
+__all__ = [
+    "PIXEL_AXIS",
+    "distributed_settings",
+    "initialize_distributed",
+    "make_mesh",
+    "map_tiles",
+    "mesh_size",
+    "replicate",
+    "sharded_tile_size",
+    "to_host",
+]
