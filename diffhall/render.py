@@ -14,8 +14,10 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
+from . import sharding
 from .camera import primary_directions
 from .scene import Camera, Scene
 from .trace import TERMS, trace
@@ -39,11 +41,14 @@ def _tile_points(camera: Camera, spp: int, tile: Array, tile_size: int) -> Array
 
 
 def _terms_flat(
-    scene: Scene, camera: Camera, tile_size: int, progress: Callable[[int, int], None] | None
+    scene: Scene, camera: Camera, tile_size: int, progress: Callable[[int, int], None] | None,
+    mesh: Mesh | None = None,
 ) -> dict[str, Array]:
-    """Per-pixel terms (H * W, C) for one camera, traced tile by tile."""
+    """Per-pixel terms (H * W, C) for one camera, traced tile by tile (over ``mesh``)."""
     n_pixels = camera.width * camera.height
     tile_size = min(tile_size, n_pixels)
+    if mesh is not None:
+        tile_size = sharding.sharded_tile_size(n_pixels, tile_size, mesh)
     n_tiles = -(-n_pixels // tile_size)
     spp = scene.spp
 
@@ -60,6 +65,9 @@ def _terms_flat(
             jax.debug.callback(progress, tile + 1, n_tiles)
         return one_tile(tile)
 
+    if mesh is not None:
+        out = sharding.map_tiles(one_tile, n_tiles, mesh)
+        return {k: v.reshape(-1, v.shape[-1])[:n_pixels] for k, v in out.items()}
     if n_tiles == 1:
         out = body(jnp.asarray(0))
         return {k: v[:n_pixels] for k, v in out.items()}
@@ -67,18 +75,18 @@ def _terms_flat(
     return {k: v.reshape(n_tiles * tile_size, -1)[:n_pixels] for k, v in out.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("camera", "tile_size", "progress"))
-def _render(scene: Scene, camera: int, tile_size: int, progress=None) -> Array:
+@functools.partial(jax.jit, static_argnames=("camera", "tile_size", "progress", "mesh"))
+def _render(scene: Scene, camera: int, tile_size: int, progress=None, mesh=None) -> Array:
     cam = scene.cameras[camera]
-    terms = _terms_flat(scene, cam, tile_size, progress)
+    terms = _terms_flat(scene, cam, tile_size, progress, mesh)
     image = sum(terms.values())
     return image.reshape(cam.height, cam.width, -1)
 
 
-@functools.partial(jax.jit, static_argnames=("camera", "tile_size"))
-def _render_terms(scene: Scene, camera: int, tile_size: int) -> dict[str, Array]:
+@functools.partial(jax.jit, static_argnames=("camera", "tile_size", "mesh"))
+def _render_terms(scene: Scene, camera: int, tile_size: int, mesh=None) -> dict[str, Array]:
     cam = scene.cameras[camera]
-    terms = _terms_flat(scene, cam, tile_size, None)
+    terms = _terms_flat(scene, cam, tile_size, None, mesh)
     return {k: v.reshape(cam.height, cam.width, -1) for k, v in terms.items()}
 
 
@@ -88,25 +96,33 @@ def render(
     *,
     tile_size: int = DEFAULT_TILE_SIZE,
     progress: Callable[[int, int], None] | None = None,
+    mesh: Mesh | None = None,
 ) -> Float[Array, "H W C"]:
     """Render ``scene`` through ``camera`` (a name or index; the first by default).
 
     Returns linear radiance of shape (height, width, C) in the scene's float dtype.
     jit-compiled; differentiable with respect to every leaf of ``scene`` in both
     modes. ``progress(done, total)`` is called as tiles finish, if given.
+    With ``mesh`` (:func:`diffhall.sharding.make_mesh`) the tiles are split over the
+    mesh's devices and the image is a global array sharded over them (no progress
+    calls); :func:`diffhall.sharding.to_host` fetches it across processes.
     """
-    return _render(scene, scene.camera_index(camera), int(tile_size), progress)
+    if mesh is not None:
+        progress = None
+    return _render(scene, scene.camera_index(camera), int(tile_size), progress, mesh)
 
 
 def render_terms(
-    scene: Scene, camera: str | int | None = None, *, tile_size: int = DEFAULT_TILE_SIZE
+    scene: Scene, camera: str | int | None = None, *, tile_size: int = DEFAULT_TILE_SIZE,
+    mesh: Mesh | None = None,
 ) -> dict[str, Float[Array, "H W C"]]:
     """The image split into SPEC.md §1's six terms at the primary hit.
 
     Keys are ``diffhall.TERMS`` plus ``"background"`` (the background colour of
     pixels whose camera ray hit nothing); the values sum to :func:`render`.
+    ``mesh`` splits the tiles over devices as in :func:`render`.
     """
-    return _render_terms(scene, scene.camera_index(camera), int(tile_size))
+    return _render_terms(scene, scene.camera_index(camera), int(tile_size), mesh)
 
 
 __all__ = ["render", "render_terms", "TERMS", "DEFAULT_TILE_SIZE"]
