@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -322,3 +323,38 @@ def test_spp4_averages_the_2x2_subpixel_points():
     blocks = fine.reshape(5, 2, 6, 2, 3).mean(axis=(1, 3))
     np.testing.assert_allclose(coarse, blocks, rtol=1e-5, atol=1e-6)
     assert np.abs(coarse - fine[::2, ::2]).max() > 1e-3  # it is not one point per pixel
+
+
+# ------------------------------------------------------------------ no retracing
+
+
+def test_changing_any_value_does_not_retrace(scenes):
+    """Every parameter path of the scene (materials, lights, medium, ambient,
+    background, objects, camera) takes a new value without a new trace."""
+    scene = eqx.tree_at(lambda s: s.cameras, scenes[0],
+                        (dh.make_camera(SPEC["camera"]["eye"], SPEC["camera"]["look_at"],
+                                        SPEC["camera"]["fov"], 4, 4),))
+
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def render(s):
+        return dh.render(s)
+
+    render(scene)
+    paths = scene.paths()
+    kinds = {p.split(".")[0] for p in paths} | {p.split(".")[-1] for p in paths}
+    assert {"materials", "lights", "ambient", "medium", "background", "objects", "cameras",
+            "F_dr", "T", "eta", "position", "normal", "fov"} <= kinds
+    for path in paths:
+        old = np.asarray(scene.get(path))
+        new = old * 0.93 + 0.031
+        if path.endswith(".position"):
+            new[3] = old[3]  # w stays 0 or 1
+        changed = scene.set(path, new)
+        assert not np.array_equal(np.asarray(changed.get(path)), old), path
+        assert np.isfinite(np.asarray(render(changed))).all(), path
+        # a Python scalar, broadcast where the leaf is a colour
+        if old.ndim <= 1 and not path.endswith((".position", ".center", ".point", ".normal",
+                                                ".eye", ".look_at", ".up")):
+            render(scene.set(path, 0.5))
+    assert eqx.debug.get_num_traces(render) == 1
