@@ -25,6 +25,7 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import Array
 
 import diffhall as dh
+from diffhall.sharding import to_host
 
 from . import _params
 from ._progress import default_progress, progress_bar
@@ -55,6 +56,7 @@ class Residuals(eqx.Module):
 
     params: tuple[_params.Parameter, ...] = eqx.field(static=True)
     cameras: tuple[int, ...] = eqx.field(static=True)  # camera index of each target
+    mesh: Any = eqx.field(static=True, default=None)  # devices to split pixels over, or None
 
     def scene(self, y: Mapping[str, Array], args: tuple) -> dh.Scene:
         scene, _, theta0 = args
@@ -63,7 +65,7 @@ class Residuals(eqx.Module):
     def __call__(self, y: Mapping[str, Array], args: tuple) -> tuple[Array, None]:
         _, targets, _ = args
         scene = self.scene(y, args)
-        parts = [(dh.render(scene, cam) - target).ravel()
+        parts = [(dh.render(scene, cam, mesh=self.mesh) - target).ravel()
                  for cam, target in zip(self.cameras, targets)]
         return jnp.concatenate(parts), None
 
@@ -206,6 +208,7 @@ def fit(
     rtol: float = 1e-6,
     atol: float = 1e-6,
     progress: bool | None = None,
+    mesh: Any = None,
 ) -> FitResult:
     """Fit the parameters ``free`` of ``scene`` so that its renders match ``targets``.
 
@@ -216,7 +219,9 @@ def fit(
     ``scene.get`` knows. ``scene`` holds the start values. ``solver`` is one of
     :data:`SOLVERS`; ``rtol``/``atol`` are optimistix's tolerances on the
     unconstrained parameters and the residuals. ``progress`` shows a tqdm bar over
-    steps (default: on in a terminal or notebook).
+    steps (default: on in a terminal or notebook). ``mesh``
+    (:func:`diffhall.sharding.make_mesh`) splits every view's pixels, so the residuals
+    and the Jacobian's rows, over its devices.
 
     Parameters the images do not determine at the start (their Jacobian columns are
     zero, or a combination of them is) are held at their start values, named in
@@ -237,14 +242,14 @@ def fit(
     renders = jacobians = 0
 
     # which coordinates the images determine, from the Jacobian at the start
-    fn = Residuals(params, cameras)
+    fn = Residuals(params, cameras, mesh)
     y0 = _params.initial_y(scene, params, theta0)
     _, J0 = _jacobian(fn, y0, args)
     renders, jacobians = renders + 1, jacobians + 1
-    start_check = identifiability(np.asarray(J0), _coordinate_index(params))
+    start_check = identifiability(to_host(J0), _coordinate_index(params))
     if start_check.frozen:
         params = _params.with_fitted(params, start_check.keep(params))
-        fn = Residuals(params, cameras)
+        fn = Residuals(params, cameras, mesh)
         y0 = _params.initial_y(scene, params, theta0)
 
     history: list[float] = []
@@ -276,13 +281,13 @@ def fit(
     index = _coordinate_index(params)
     if y:
         residual, J = _jacobian(fn, y, args)
-        J = np.asarray(J)
+        J = to_host(J)
         end_check = identifiability(J, index)
         jacobians += 1
     else:
         residual, J, end_check = fn(y, args)[0], None, Identifiability()
     renders += 1
-    residual = np.asarray(residual)
+    residual = to_host(residual)
     values, G = _reported(params, scene, y, theta0)
     std = standard_errors(residual, J, np.asarray(G), index, end_check)
     result_values, result_std = _by_path(params, scene, values, std)
