@@ -190,9 +190,12 @@ class Reference:
             colors, size = mat["checker"]
             q = P / size
             cell = sum(math.floor(x) for x in q)
-            # distance to the nearest cell edge, relative to the rounding error of P / size
+            # distance to the nearest cell edge, relative to the error of P / size: from
+            # rounding P itself, and from the ray's direction, magnified t / |cos| times
+            # along the surface at a grazing hit
             edge = min(min(x - math.floor(x), math.ceil(x) - x) for x in q)
-            self._note(edge / max(1.0, *(abs(x) for x in q)))
+            grazing = t / (size * max(abs(float(d @ N_out)), 1e-12))
+            self._note(edge / max(1.0, grazing, *(abs(x) for x in q)))
             F_dr = colors[cell % 2]  # Python's % is the floored mod
         else:
             F_dr = mat["F_dr"]

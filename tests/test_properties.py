@@ -21,7 +21,7 @@ import diffhall as dh
 from diffhall import hall
 
 SPEC = dict(
-    camera=dict(eye=[0.4, 1.3, 6.0], look_at=[0.0, -0.2, 0.0], fov=42.0, width=16, height=16),
+    camera=dict(eye=[0.4, 2.6, 5.2], look_at=[0.0, -0.4, 0.0], fov=42.0, width=16, height=16),
     materials={
         "red": dict(k_dr=0.6, k_sr=0.4, n=20.0, F_dr=[0.9, 0.2, 0.1]),
         "chalk": dict(k_dr=0.9, F_dr=[0.8, 0.8, 0.7]),

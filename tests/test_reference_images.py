@@ -42,7 +42,7 @@ SPECS = {
     # coloured glass and an opaque sphere on a checker floor; a point and a
     # directional light; coloured partial shadows; inside hits through the glass
     "glass_checker_depth3": dict(
-        camera=dict(eye=[0.3, 1.2, 6.0], look_at=[0.0, -0.2, 0.0], fov=38.0,
+        camera=dict(eye=[0.3, 2.6, 5.2], look_at=[0.0, -0.4, 0.0], fov=38.0,
                     width=16, height=14),
         materials={
             "red": dict(k_dr=0.7, k_sr=0.3, n=20.0, F_dr=[0.9, 0.2, 0.1]),
