@@ -84,14 +84,16 @@ SPECS = {
         medium_T=[0.9, 0.95, 0.98], depth=3, spp=4,
     ),
     # the camera and a light inside a big translucent sphere: primary hits from
-    # inside, shadow rays leaving P's own object through its far side
+    # inside, shadow rays leaving P's own object through its far side; a checker ball
     "camera_inside_sphere": dict(
         camera=dict(eye=[0.0, 0.0, 1.5], look_at=[0.0, -0.3, 0.0], fov=70.0,
                     width=14, height=12),
         materials={
             "shell": dict(k_dr=0.4, k_sr=0.3, k_st=0.5, n=10.0, n_t=5.0, eta=1.2,
                           F_dr=[0.7, 0.6, 0.5], T=[0.9, 0.8, 0.7]),
-            "ball": dict(k_dr=0.8, k_sr=0.2, n=15.0, F_dr=[0.2, 0.5, 0.9]),
+            "ball": dict(k_dr=0.8, k_sr=0.2, n=15.0,
+                         F_dr={"checker": {"colors": [[0.2, 0.5, 0.9], [0.9, 0.8, 0.1]],
+                                           "size": 0.25}}),
         },
         objects=[
             dict(type="sphere", center=[0.0, 0.0, 0.0], radius=3.0, material="shell"),
@@ -121,14 +123,16 @@ SPECS = {
         ambient=0.1, background=0.3, depth=1, n_channels=1,
     ),
     # C = 5: two mirrors facing each other through an absorbing coloured medium,
-    # exponents at 0 and 1000
+    # exponents at 0 and 1000, a checker on a sphere
     "mirrors_C5": dict(
         camera=dict(eye=[0.0, 0.3, 5.0], look_at=[0.0, 0.0, 0.0], fov=40.0,
                     width=16, height=10),
         materials={
             "mirror": dict(k_dr=0.1, k_sr=0.85, n=1000.0, F_sr=[1.0, 0.9, 0.8, 0.7, 0.6],
                            F_dr=[0.2, 0.4, 0.6, 0.8, 1.0]),
-            "matte": dict(k_dr=0.6, k_sr=0.2, n=0.0, F_dr=[0.9, 0.7, 0.5, 0.3, 0.1]),
+            "matte": dict(k_dr=0.6, k_sr=0.2, n=0.0,
+                          F_dr={"checker": {"colors": [[0.9, 0.7, 0.5, 0.3, 0.1], [0.1] * 5],
+                                            "size": 0.3}}),
             "ground": dict(k_dr=0.5, k_sr=0.4, n=3.0,
                            F_dr={"checker": {"colors": [[1.0] * 5, [0.1, 0.2, 0.3, 0.4, 0.5]],
                                              "size": 0.9}}),
@@ -136,7 +140,7 @@ SPECS = {
         objects=[
             dict(type="sphere", center=[-1.0, 0.0, 0.0], radius=0.9, material="mirror"),
             dict(type="sphere", center=[1.0, 0.0, 0.0], radius=0.9, material="mirror"),
-            dict(type="sphere", center=[0.0, 0.9, -1.5], radius=0.5, material="matte"),
+            dict(type="sphere", center=[0.0, 1.0, -0.6], radius=0.5, material="matte"),
             dict(type="plane", point=[0.0, -0.95, 0.0], normal=[0.0, 1.0, 0.0],
                  material="ground"),
         ],
