@@ -276,7 +276,8 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
 
     def step(carry, xs):
         records, terms = carry
-        r = jax.tree.map(lambda x: x[xs["node"]], records)
+        r = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, xs["node"], keepdims=False),
+                         records)
         s = surface_at(scene, geom, table, r["o"], r["d"])
         hit, dist = s.hit[:, None], s.t[:, None]
         # the weight in the pixel: the parent's "from surfaces" factor times its weight
@@ -292,8 +293,9 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
         own = beta * jnp.stack([own[k] for k in _OWN_TERMS])
         terms = terms + jnp.einsum("kj,jnc->knc", xs["to_term"], own)
         reflected, transmitted = _child_records(s, beta)
+        put = jax.lax.dynamic_update_index_in_dim  # in place, unlike a scatter
         records = jax.tree.map(
-            lambda buf, a, b: buf.at[xs["slots"][0]].set(a).at[xs["slots"][1]].set(b),
+            lambda buf, a, b: put(put(buf, a, xs["slots"][0], 0), b, xs["slots"][1], 0),
             records, reflected, transmitted)
         return (records, terms), None
 
