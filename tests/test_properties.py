@@ -7,6 +7,7 @@ test here recompiles it.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -294,20 +295,24 @@ def grey_spec(C: int, width: int, height: int, spp: int) -> dict:
     )
 
 
+@functools.cache
+def grey_render(C: int, width: int, height: int, spp: int) -> np.ndarray:
+    return np.asarray(dh.render(ref.scene_from_spec(grey_spec(C, width, height, spp))))
+
+
 def test_spectrum_axis_of_any_length():
     """A grey scene rendered with C = 1 and C = 5 gives the same grey image."""
-    images = {C: np.asarray(dh.render(ref.scene_from_spec(grey_spec(C, 10, 8, 1))))
-              for C in (1, 5)}
+    images = {C: grey_render(C, 12, 10, 1) for C in (1, 5)}
     for C, image in images.items():
-        assert image.shape == (8, 10, C) and np.isfinite(image).all()
+        assert image.shape == (10, 12, C) and np.isfinite(image).all()
         np.testing.assert_allclose(image, np.broadcast_to(images[1], image.shape), rtol=1e-6,
                                    atol=1e-7)
     assert images[1].max() > 0.3
     # channels are independent: a colour in one band shows in that band only
-    five = ref.scene_from_spec(grey_spec(5, 10, 8, 1)).set("lights.0.color",
-                                                           [1.0, 0.0, 0.0, 0.0, 2.0])
+    five = ref.scene_from_spec(grey_spec(5, 12, 10, 1)).set("lights.0.color",
+                                                            [1.0, 0.0, 0.0, 0.0, 2.0])
     image = np.asarray(dh.render(five))
-    expected = ref.render({**grey_spec(5, 10, 8, 1),
+    expected = ref.render({**grey_spec(5, 12, 10, 1),
                            "lights": [dict(position=[2.0, 3.0, 2.0, 1.0],
                                            color=[1.0, 0.0, 0.0, 0.0, 2.0])]})
     ok = expected["margin"] >= MARGIN
@@ -317,10 +322,10 @@ def test_spectrum_axis_of_any_length():
 def test_spp4_averages_the_2x2_subpixel_points():
     """With spp = 4, pixel (c, r) averages the points (c + 1/4 or 3/4, r + 1/4 or 3/4):
     exactly the pixel centres of the same view at twice the resolution."""
-    fine = np.asarray(dh.render(ref.scene_from_spec(grey_spec(3, 12, 10, 1))))
-    coarse = np.asarray(dh.render(ref.scene_from_spec(grey_spec(3, 6, 5, 4))))
-    assert coarse.shape == (5, 6, 3)
-    blocks = fine.reshape(5, 2, 6, 2, 3).mean(axis=(1, 3))
+    fine = grey_render(1, 12, 10, 1)
+    coarse = grey_render(1, 6, 5, 4)
+    assert coarse.shape == (5, 6, 1)
+    blocks = fine.reshape(5, 2, 6, 2, 1).mean(axis=(1, 3))
     np.testing.assert_allclose(coarse, blocks, rtol=1e-5, atol=1e-6)
     assert np.abs(coarse - fine[::2, ::2]).max() > 1e-3  # it is not one point per pixel
 

@@ -149,7 +149,7 @@ SPECS = {
         medium_T=[0.95, 0.9, 0.85, 0.8, 0.75], depth=3, n_channels=5,
     ),
 }
-SPECS["glass_checker_depth0"] = {**SPECS["glass_checker_depth3"], "depth": 0}
+# depth 0 against the reference: tests/test_properties.py::test_depth_0_is_the_local_terms
 
 
 def compare(image: np.ndarray, expected: dict[str, np.ndarray]) -> tuple[np.ndarray, int]:
