@@ -107,11 +107,11 @@ def _solve(solver, fn, y0, args, max_steps, report):
     history = jnp.zeros((max_steps,), dtype)
 
     def cond(carry):
-        _, step, _, terminate, result, _ = carry
+        _, _, step, _, terminate, result, _ = carry
         return (step < max_steps) & ~terminate & (result == optx.RESULTS.successful)
 
     def body(carry):
-        y, step, dynamic, _, _, history = carry
+        y, good_y, step, dynamic, _, _, history = carry
         state = eqx.combine(static, dynamic)
         y, state, _ = solver.step(objective, y, args, options, state, tags)
         terminate, result = solver.terminate(objective, y, args, options, state, tags)
@@ -119,14 +119,17 @@ def _solve(solver, fn, y0, args, max_steps, report):
                                     for v in jax.tree_util.tree_leaves(y)]))
         result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
         loss = _loss_of_state(state, m)
+        # a step into non-finite residuals ends the solve; report the last finite point
+        good_y = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.isfinite(loss), a, b),
+                                        y, good_y)
         if report is not None:
             jax.debug.callback(report, step + 1, loss, ordered=True)
         history = history.at[step].set(loss)
         new_dynamic, _ = eqx.partition(state, eqx.is_array)
-        return y, step + 1, new_dynamic, terminate, result, history
+        return y, good_y, step + 1, new_dynamic, terminate, result, history
 
-    carry = (y0, jnp.array(0), dynamic, terminate, result, history)
-    y, steps, dynamic, terminate, result, history = jax.lax.while_loop(cond, body, carry)
+    carry = (y0, y0, jnp.array(0), dynamic, terminate, result, history)
+    _, y, steps, dynamic, terminate, result, history = jax.lax.while_loop(cond, body, carry)
     result = optx.RESULTS.where(
         (result == optx.RESULTS.successful) & ~terminate,
         optx.RESULTS.nonlinear_max_steps_reached,
@@ -249,8 +252,12 @@ def fit(
     start_check = identifiability(to_host(J0), _coordinate_index(params))
     if start_check.frozen:
         params = _params.with_fitted(params, start_check.keep(params))
-        fn = Residuals(params, cameras, mesh)
-        y0 = _params.initial_y(scene, params, theta0)
+        # a parameter held whole is at its start value in ``scene`` already: leaving it
+        # out of the residuals keeps their structure that of the fit without it
+        active = tuple(p for p in params if p.fitted)
+        fn = Residuals(active, cameras, mesh)
+        args = (scene, images, {p.name: theta0[p.name] for p in active})
+        y0 = _params.initial_y(scene, active, theta0)
 
     history: list[float] = []
     if y0:
@@ -269,7 +276,8 @@ def fit(
             steps = int(steps)
         finally:
             bar.close()
-        history = [float(v) for v in np.asarray(hist)[:steps]]
+        # a step that met non-finite residuals has no loss to record
+        history = [float(v) for v in np.asarray(hist)[:steps] if np.isfinite(v)]
         renders, jacobians = renders + steps, jacobians + steps
         converged = bool(terminate) and result == optx.RESULTS.successful
         message = optx.RESULTS[result] or "converged"
@@ -288,7 +296,11 @@ def fit(
         residual, J, end_check = fn(y, args)[0], None, Identifiability()
     renders += 1
     residual = to_host(residual)
-    values, G = _reported(params, scene, y, theta0)
+    if y:
+        values, G = _reported(params, scene, y, theta0)
+    else:
+        values = ravel_pytree(_params.reported_values(scene, params, y, theta0))[0]
+        G = np.zeros((values.shape[0], 0), dtype=values.dtype)
     std = standard_errors(residual, J, np.asarray(G), index, end_check)
     result_values, result_std = _by_path(params, scene, values, std)
     undetermined = []
@@ -300,8 +312,11 @@ def fit(
             _blank(result_std, path, flat)
     notes = _params.product_notes(params) + start_check.notes + [
         f"{n} (at the solution: its value there is not reliable)" for n in end_check.notes]
+    fitted_scene = scene
+    for path, value in result_values.items():  # in the reported gauge, max(F) = 1
+        fitted_scene = fitted_scene.set(path, jnp.asarray(value, dtype=scene.ambient.dtype))
     return FitResult(
-        scene=fn.scene(y, args),
+        scene=fitted_scene,
         params=result_values,
         std_err=result_std,
         start={path: np.asarray(scene.get(path), dtype=float).tolist()

@@ -4,8 +4,9 @@ A fit works on unconstrained coordinates ``u``; each free parameter maps them to
 its physical value ``theta`` through a reparametrisation that keeps it inside its
 bounds (never a clip, which would zero the gradient at the bound):
 
-- ``unit``: k in [0, 1], theta = sigmoid(u);
-- ``positive``: exponents, colours, T, radii, theta = softplus(u) >= 0;
+- ``unit``: k in [0, 1], and T (a material's or the medium's transmittance per unit
+  length: above 1, T^dist would grow without bound along long rays), theta = sigmoid(u);
+- ``positive``: exponents, colours, radii, theta = softplus(u) >= 0;
 - ``above`` / ``below``: a material's eta on the side of the medium's eta that its
   start is on, theta = eta_medium + softplus(u) or eta_medium * sigmoid(u), so a fit
   never crosses beta = 1 (where the refraction flips and the loss is not smooth);
@@ -74,12 +75,14 @@ def _bound(scene: dh.Scene, path: str) -> str:
     parts = path.split(".")
     field = parts[-1]
     if parts[0] == "materials":
-        if field in ("k_dr", "k_sr", "k_st"):
+        if field in ("k_dr", "k_sr", "k_st", "T"):
             return "unit"
         if field == "eta":
             start = float(scene.get(path))
             return "below" if start < float(scene.medium.eta) else "above"
         return "positive"  # n, n_t and the colours
+    if path == "medium.T":
+        return "unit"
     if parts[0] == "lights" and field == "position":
         return "real"
     if parts[0] == "objects" and field != "radius":
