@@ -162,7 +162,8 @@ def shadow_factor(
                                         dist)):
         for crossed in masks:
             S = S * jnp.where(crossed[:, None], k_st_F_st[j], 1.0)
-    return S.reshape(*shape[:-1], -1)
+    # C explicitly: with no lights the array is empty and -1 cannot be inferred
+    return S.reshape(*shape[:-1], k_st_F_st.shape[-1])
 
 
 def local_terms(scene: Scene, geom: Geometry, table: Array, s: Surface) -> dict[str, Array]:
