@@ -25,6 +25,7 @@ counted, and the test fails if they are more than MAX_EXEMPT_FRACTION of the ima
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 import reference as ref
@@ -176,3 +177,26 @@ def test_render_matches_reference(name):
     )
     # the scene is not trivially dark: the comparison saw real radiance
     assert expected["image"].max() > 0.1
+
+
+# In float64 the same comparison leaves only float64 rounding: the float32 budget
+# above scaled by u64 / u32 = 2^-29 is ~6e-14 absolute and ~1e-12 relative; allow
+# ten times that. Agreement this close means the same conventions everywhere, down to
+# the 1e-4 ray offsets and where distances are measured from (measured: 1e-14).
+ATOL_64 = 1e-12
+RTOL_64 = 1e-11
+MARGIN_64 = 1e-10
+
+
+@pytest.mark.parametrize("name", ["water_dielectric_spp4"])
+def test_render_matches_reference_in_float64(name):
+    spec = SPECS[name]
+    with jax.enable_x64(True):
+        image = np.asarray(dh.render(ref.scene_from_spec(spec)))
+    assert image.dtype == np.float64
+    expected = ref.render(spec)
+    exempt = expected["margin"] < MARGIN_64
+    assert exempt.sum() <= 2
+    within = np.abs(image - expected["image"]) <= ATOL_64 + RTOL_64 * np.abs(expected["image"])
+    bad = np.argwhere(~(within.all(axis=-1) | exempt))
+    assert bad.size == 0, f"{len(bad)} pixels differ (first {bad[:5].tolist()})"
