@@ -1,0 +1,1 @@
+"""diffhall's benchmarks (and Mitsuba 3 as a peer): run ``python -m benchmarks``."""

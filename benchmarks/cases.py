@@ -1,0 +1,198 @@
+"""One benchmark case, run in its own process: ``python -m benchmarks.cases CASE SIZE``.
+
+Prints one JSON object on its last line of stdout. Each case runs alone in a fresh
+process so that its peak memory is its own:
+
+- ``rss_before_mb``: resident memory after imports, scene loading and compilation;
+- ``peak_mb``: the peak resident memory (Linux ``VmHWM``, reset through
+  ``/proc/self/clear_refs`` just before the timed runs) while the case runs;
+- ``temp_mb`` = ``peak_mb - rss_before_mb``: what the computation itself needed.
+
+``compile_s`` is ``jax.jit(f).lower(...).compile()``: tracing, lowering and XLA
+compilation (``compile_cpu_s``: the CPU time it took, less sensitive to other load
+on the machine; for the fit, the whole first fit). ``times_s`` are wall-clock
+times of the compiled function after one warm-up call; ``median_s`` is their median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+BENCH_SCENE = Path(__file__).resolve().parent.parent / "data" / "scenes" / "bench.toml"
+
+JACOBIAN_PARAMS = (
+    "materials.diffuse.k_dr",
+    "materials.plastic.k_dr",
+    "materials.plastic.k_sr",
+    "materials.plastic.n",
+    "materials.glass.k_sr",
+    "materials.glass.k_st",
+    "materials.glass.eta",
+    "materials.mirror.k_sr",
+    "materials.floor.k_dr",
+    "lights.0.color",  # 3 scalars
+)
+"""The 12 scalar parameters of the forward-mode Jacobian case."""
+
+FIT_TRUE = {"materials.diffuse.k_dr": 0.9, "materials.plastic.k_sr": 0.35,
+            "materials.mirror.k_sr": 0.9}
+FIT_START = {"materials.diffuse.k_dr": 0.6, "materials.plastic.k_sr": 0.2,
+             "materials.mirror.k_sr": 0.7}
+"""The 3-parameter Levenberg–Marquardt fit: true values (those of bench.toml) and start."""
+
+CASES = ("forward", "gradient", "jacobian", "fit")
+
+
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise KeyError(field)
+
+
+def _reset_peak() -> bool:
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # resets VmHWM to the current RSS (Linux >= 4.0)
+        return True
+    except OSError:
+        return False
+
+
+def load_bench_scene(size: int, scene_path: Path = BENCH_SCENE):
+    import diffhall as dh
+
+    scene = dh.load_scene(scene_path)
+    cam = dataclasses.replace(scene.cameras[0], width=size, height=size)
+    return scene.replace(cameras=(cam,))
+
+
+def _timed(fn, args, repeats: int) -> list[float]:
+    import jax
+
+    jax.block_until_ready(fn(*args))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return times
+
+
+def set_params(scene, theta):
+    """The scene with JACOBIAN_PARAMS set from the flat vector theta (12,)."""
+    i = 0
+    for path in JACOBIAN_PARAMS:
+        size = scene.get(path).size
+        scene = scene.set(path, theta[i : i + size].reshape(scene.get(path).shape))
+        i += size
+    return scene
+
+
+def flat_params(scene):
+    import jax.numpy as jnp
+
+    return jnp.concatenate([jnp.ravel(scene.get(p)) for p in JACOBIAN_PARAMS])
+
+
+def run_case(case: str, size: int, repeats: int, scene_path: Path,
+             compiler_options: dict | None = None) -> dict:
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import diffhall as dh
+
+    scene = load_bench_scene(size, scene_path)
+    out: dict = dict(case=case, size=size, pixels=size * size, depth=scene.depth,
+                     spp=scene.spp, lights=int(scene.lights.color.shape[0]),
+                     jax=jax.__version__, compiler_options=compiler_options or {})
+    jit = (lambda f: jax.jit(f, compiler_options=compiler_options)) if compiler_options \
+        else jax.jit
+
+    if case == "fit":
+        import fitting
+
+        target = dh.render(scene)
+        start = scene
+        for path, value in FIT_START.items():
+            start = start.set(path, value)
+        free = list(FIT_START)
+        t, c = time.perf_counter(), time.process_time()
+        first = fitting.fit(start, target, free, progress=False)
+        out["compile_s"] = time.perf_counter() - t  # the first fit, compilation included
+        out["compile_cpu_s"] = time.process_time() - c
+        rss = _status_kb("VmRSS")
+        _reset_peak()
+        times, result = [], first
+        for _ in range(repeats):
+            t = time.perf_counter()
+            result = fitting.fit(start, target, free, progress=False)
+            times.append(time.perf_counter() - t)
+        out.update(
+            steps=int(result.steps), converged=bool(result.converged), loss=float(result.loss),
+            fitted={k: float(v) for k, v in result.params.items()}, true=FIT_TRUE,
+            start=FIT_START,
+            max_abs_error=max(abs(float(result.params[k]) - FIT_TRUE[k]) for k in FIT_TRUE),
+        )
+    else:
+        if case == "forward":
+            fn, args = jit(lambda s: dh.render(s)), (scene,)
+        elif case == "gradient":
+            target = dh.render(scene.set("materials.diffuse.k_dr", 0.7))
+
+            def loss(materials):
+                s = eqx.tree_at(lambda s: s.materials, scene, materials)
+                return jnp.mean((dh.render(s) - target) ** 2)
+
+            fn, args = jit(jax.grad(loss)), (scene.materials,)
+        elif case == "jacobian":
+            fn = jit(jax.jacfwd(lambda theta: dh.render(set_params(scene, theta)).ravel()))
+            args = (flat_params(scene),)
+            out["parameters"] = list(JACOBIAN_PARAMS)
+            out["n_parameters"] = int(args[0].size)
+        else:
+            raise SystemExit(f"unknown case {case!r} (known: {', '.join(CASES)})")
+        t, c = time.perf_counter(), time.process_time()
+        fn = fn.lower(*args).compile()
+        out["compile_s"] = time.perf_counter() - t
+        out["compile_cpu_s"] = time.process_time() - c
+        value = fn(*args)
+        out["finite"] = bool(all(jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(value)))
+        rss = _status_kb("VmRSS")
+        _reset_peak()
+        times = _timed(fn, args, repeats)
+    out["times_s"] = times
+    out["median_s"] = statistics.median(times)
+    out["rss_before_mb"] = rss / 1024
+    out["peak_mb"] = _status_kb("VmHWM") / 1024
+    out["temp_mb"] = out["peak_mb"] - out["rss_before_mb"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("case", choices=CASES)
+    p.add_argument("size", type=int)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--scene", type=Path, default=BENCH_SCENE)
+    p.add_argument("--legacy-emitters", action="store_true",
+                   help="compile with xla_cpu_use_fusion_emitters=false (per compilation)")
+    a = p.parse_args(argv)
+    opts = {"xla_cpu_use_fusion_emitters": False} if a.legacy_emitters else None
+    out = run_case(a.case, a.size, a.repeats, a.scene, opts)
+    sys.stdout.flush()
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    main()

@@ -1,0 +1,30 @@
+"""The benchmark command runs end to end at a tiny size and writes its JSON.
+
+No timing assertions: speed targets are checked by the benchmark itself.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_benchmark_command_writes_json(tmp_path):
+    out = tmp_path / "bench.json"
+    p = subprocess.run(
+        [sys.executable, "-m", "benchmarks", "--sizes", "16", "--cases", "forward",
+         "--repeats", "1", "--no-peer", "--legacy-size", "0", "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )
+    assert p.returncode == 0, p.stderr + p.stdout
+    report = json.loads(out.read_text())
+    (forward,) = report["results"]
+    assert forward["case"] == "forward" and forward["size"] == 16
+    assert forward["finite"] is True
+    assert forward["median_s"] > 0 and forward["peak_mb"] > 0
+    # ray queries = pixels x spp x tree segments x (1 + lights); bench.toml: depth 3, 2 lights
+    assert forward["ray_queries"] == 16 * 16 * 1 * 15 * 3
+    assert {c["target"] for c in report["targets"]} >= {"forward 256² [s]"}
+    assert "median s" in p.stdout and "Mitsuba 3: not run" in p.stdout
