@@ -537,3 +537,17 @@ def test_randomly_edited_scene_text_loads_or_is_refused(edits):
         assert str(err).startswith("edited.toml") and "\n" not in str(err)
     else:
         assert isinstance(scene, dh.Scene)
+
+
+@pytest.mark.parametrize("path", sorted(SCENES.glob("*.toml")), ids=lambda p: p.name)
+def test_example_scenes_render_finite_and_lit(path):
+    """Every shipped scene renders (tiny, here) without NaN and is not black."""
+    import dataclasses
+
+    scene = dh.load_scene(path)
+    camera = scene.cameras[0]
+    small = dataclasses.replace(camera, width=12, height=round(12 * camera.height
+                                                                / camera.width))
+    img = np.asarray(dh.render(scene.replace(cameras=(small,), spp=1)))
+    assert np.all(np.isfinite(img)) and img.min() >= 0.0
+    assert img.mean() > 0.05
