@@ -59,14 +59,17 @@ Path_ = tuple[str | int, ...]
 
 
 def load_scene(source: str | os.PathLike | Mapping[str, Any]) -> Scene:
-    """A scene from a TOML file (a path) or from the dict that ``tomllib`` would give.
+    """A scene from a TOML file (a path), TOML text, or the dict ``tomllib`` would give.
 
-    Raises :class:`~diffhall.SceneError` naming the file, key, line and what was
-    expected for anything SPEC.md §3 refuses. Floats are JAX's default dtype
-    (float64 under ``jax_enable_x64``). For TOML text, use :func:`loads_scene`.
+    A string holding a line break is TOML text (no file name has one); any other
+    string is a path. Raises :class:`~diffhall.SceneError` naming the file, key,
+    line and what was expected for anything SPEC.md §3 refuses. Floats are JAX's
+    default dtype (float64 under ``jax_enable_x64``).
     """
     if isinstance(source, Mapping):
         return _Reader("<dict>", None).scene(source)
+    if isinstance(source, str) and "\n" in source:
+        return loads_scene(source)
     path = Path(source)
     try:
         raw = path.read_bytes()

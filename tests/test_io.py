@@ -207,6 +207,7 @@ def test_load_from_path_and_dict(tmp_path, valid):
     assert_same_scene(dh.load_scene(path), valid)
     assert_same_scene(dh.load_scene(str(path)), valid)
     assert_same_scene(dh.load_scene(tomllib.loads(VALID)), valid)
+    assert_same_scene(dh.load_scene(VALID), valid)  # a string with line breaks is TOML
 
 
 @pytest.mark.parametrize("path", sorted(SCENES.glob("*.toml")), ids=lambda p: p.name)
