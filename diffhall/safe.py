@@ -91,4 +91,6 @@ def fresnel_reflectance(cos_i: Array, eta_near: Array, eta_far: Array) -> Array:
     cos_t = safe_sqrt(1.0 - sin_t2)
     rs = safe_div(eta_near * cos_i - eta_far * cos_t, eta_near * cos_i + eta_far * cos_t)
     rp = safe_div(eta_near * cos_t - eta_far * cos_i, eta_near * cos_t + eta_far * cos_i)
-    return jnp.where(tir, 1.0, 0.5 * (rs**2 + rp**2))
+    # matched indices are no interface: exactly 0, also at grazing (where sin_t2 = 1
+    # would say TIR) and where rounding leaves cos_t != cos_i
+    return jnp.where(eta_near == eta_far, 0.0, jnp.where(tir, 1.0, 0.5 * (rs**2 + rp**2)))
