@@ -76,6 +76,8 @@ def check_image_path(path: str | os.PathLike, n_channels: int | None = None) -> 
     folder = path.parent
     if path.is_dir():
         raise InputError(f"{path}: is a folder, expected an image file name")
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"cannot write {path}: {folder} is not a folder")
     if not folder.is_dir():
         raise InputError(f"cannot write {path}: the folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):

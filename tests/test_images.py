@@ -158,6 +158,12 @@ def test_check_image_path(tmp_path):
         images.check_image_path(tmp_path / "no" / "x.png", 3)
     with pytest.raises(dh.InputError, match="unknown image type"):
         images.check_image_path(tmp_path / "x.bmp", 3)
+    (tmp_path / "plain").write_text("")
+    with pytest.raises(dh.InputError, match="plain is not a folder"):
+        images.check_image_path(tmp_path / "plain" / "x.png", 3)
+    (tmp_path / "taken.exr").mkdir()
+    with pytest.raises(dh.InputError, match="is a folder"):
+        images.check_image_path(tmp_path / "taken.exr", 3)
 
 
 def test_failed_write_leaves_existing_file_and_no_temporary(tmp_path, monkeypatch):
