@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from .io import atomic_path, atomic_write
 from .scene import InputError
@@ -26,7 +27,7 @@ from .scene import InputError
 IMAGE_EXTENSIONS = (".png", ".exr", ".npy")
 
 
-def srgb_encode(linear: Any) -> np.ndarray:
+def srgb_encode(linear: ArrayLike) -> np.ndarray:
     """The sRGB transfer function (IEC 61966-2-1), linear -> encoded; not clamped."""
     x = np.asarray(linear, dtype=np.float64)
     # the power's branch is only taken above the knee; clip keeps it off negatives
@@ -34,7 +35,7 @@ def srgb_encode(linear: Any) -> np.ndarray:
                     1.055 * np.power(np.maximum(x, 0.0031308), 1 / 2.4) - 0.055)
 
 
-def srgb_decode(encoded: Any) -> np.ndarray:
+def srgb_decode(encoded: ArrayLike) -> np.ndarray:
     """The inverse of :func:`srgb_encode`, encoded -> linear."""
     x = np.asarray(encoded, dtype=np.float64)
     return np.where(x <= 0.04045, x / 12.92,
@@ -93,7 +94,7 @@ def _png_channels_message(path: Path, C: int) -> str:
 # --------------------------------------------------------------------------- saving
 
 
-def save_image(path: str | os.PathLike, image: Any) -> None:
+def save_image(path: str | os.PathLike, image: Float[ArrayLike, "H W *C"]) -> None:
     """Write a linear image (H, W, C) or (H, W) to ``path``, by extension (see module doc)."""
     path = Path(path)
     ext = _extension(path)
@@ -141,7 +142,7 @@ def _write_exr(path: Path, img: np.ndarray) -> None:
 # --------------------------------------------------------------------------- loading
 
 
-def load_image(path: str | os.PathLike) -> np.ndarray:
+def load_image(path: str | os.PathLike) -> Float[np.ndarray, "H W C"]:
     """A linear float32 image (H, W, C) from ``path``, by extension (see module doc).
 
     PNGs (8- or 16-bit, grey or RGB, opaque alpha allowed) are decoded from sRGB.
