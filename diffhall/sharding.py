@@ -173,15 +173,86 @@ def initialize_distributed(
     ``jax.devices()`` lists the devices of all processes and :func:`make_mesh` spans
     them. Arguments as in :func:`distributed_settings`. On CPU the processes
     exchange data through JAX's CPU collectives (gloo by default).
+    Raises :class:`diffhall.InputError` when the settings are incomplete or wrong.
     """
     settings = distributed_settings(coordinator_address, num_processes, process_id)
-    jax.distributed.initialize(**settings, initialization_timeout=initialization_timeout)
+    try:
+        jax.distributed.initialize(**settings, initialization_timeout=initialization_timeout)
+    except ValueError as err:  # JAX's word for settings it could not complete
+        raise InputError(
+            f"distributed setup: {_first_line(err)} (give the coordinator HOST:PORT, the "
+            f"number of processes and this process's id, or set {COORDINATOR_ENV}, "
+            f"{NUM_PROCESSES_ENV} and {PROCESS_ID_ENV}, or run under SLURM or Open MPI)"
+        ) from None
+
+
+def cluster_detected() -> bool:
+    """Whether this process runs under a launcher JAX reads its settings from
+    (a SLURM step or Open MPI's mpirun)."""
+    slurm = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID",
+             "SLURM_LOCALID")
+    return all(v in os.environ for v in slurm) or "OMPI_MCA_orte_hnp_uri" in os.environ
+
+
+def add_distributed_arguments(parser: Any) -> None:
+    """``--distributed`` and the process options, for an argparse (sub)parser."""
+    group = parser.add_argument_group(
+        "scaling out",
+        "With --distributed the pixels of every image are split over all the devices "
+        "JAX sees. Several processes (one per host, or several on one machine) are "
+        "joined with jax.distributed when a coordinator or process count is given "
+        f"(options, or {COORDINATOR_ENV}, {NUM_PROCESSES_ENV}, {PROCESS_ID_ENV}) or "
+        "the run is a SLURM step or under mpirun; run the same command in every "
+        "process. Only process 0 writes output files.",
+    )
+    group.add_argument("--distributed", action="store_true",
+                       help="split the work over all devices (and processes)")
+    group.add_argument("--coordinator", metavar="HOST:PORT",
+                       help=f"process 0's address (default: ${COORDINATOR_ENV} or the "
+                            "cluster's)")
+    group.add_argument("--num-processes", metavar="N", type=int,
+                       help=f"how many processes take part (default: ${NUM_PROCESSES_ENV} "
+                            "or the cluster's)")
+    group.add_argument("--process-id", metavar="I", type=int,
+                       help=f"this process's id, 0 to N-1 (default: ${PROCESS_ID_ENV} or "
+                            "the cluster's)")
+
+
+def mesh_from_arguments(args: Any) -> Mesh | None:
+    """The mesh for a command run with :func:`add_distributed_arguments`' options:
+    None without ``--distributed``; otherwise, after joining the other processes
+    where there are any, a mesh over every device. Call it before any JAX work."""
+    given = {"--coordinator": args.coordinator, "--num-processes": args.num_processes,
+             "--process-id": args.process_id}
+    if not args.distributed:
+        named = [k for k, v in given.items() if v is not None]
+        if named:
+            raise InputError(f"{', '.join(named)}: only used with --distributed")
+        return None
+    settings = distributed_settings(args.coordinator, args.num_processes, args.process_id)
+    if any(v is not None for v in settings.values()) or cluster_detected():
+        initialize_distributed(**settings)
+    return make_mesh()
+
+
+def is_writer() -> bool:
+    """Whether this process writes output files: process 0 (the only one alone)."""
+    return jax.process_index() == 0
+
+
+def _first_line(err: BaseException) -> str:
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return lines[0] if lines else type(err).__name__
 
 
 __all__ = [
     "PIXEL_AXIS",
+    "add_distributed_arguments",
+    "cluster_detected",
     "distributed_settings",
     "initialize_distributed",
+    "is_writer",
+    "mesh_from_arguments",
     "make_mesh",
     "map_tiles",
     "mesh_size",
