@@ -15,6 +15,8 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
+from . import sharding
+
 PROG = "diffhall"
 
 _DESCRIPTION = """\
@@ -92,6 +94,7 @@ def _add_render(subparsers) -> None:
     p.add_argument("--depth", metavar="D", type=_at_least(0, "an integer >= 0"),
                    help="ray-tree depth; 0 renders the local terms only "
                         "(default: the file's [render] depth)")
+    sharding.add_distributed_arguments(p)
     p.set_defaults(func=render_command)
 
 
@@ -114,13 +117,12 @@ def _progress(width: int, height: int) -> Callable[[int, int], None]:
 
 def render_command(args: argparse.Namespace) -> int:
     """``diffhall render``: load, override, check the output path, render, save."""
-    import numpy as np
-
     from .images import check_image_path, save_image
     from .io import load_scene
     from .render import render
     from .scene import InputError, SceneError
 
+    mesh = sharding.mesh_from_arguments(args)  # joins other processes before any JAX work
     scene = load_scene(args.scene)
     if args.camera is None:
         index = 0
@@ -146,7 +148,9 @@ def render_command(args: argparse.Namespace) -> int:
     output = check_image_path(args.output, scene.n_channels)
 
     progress = _progress(camera.width, camera.height) if sys.stderr.isatty() else None
-    image = np.asarray(render(scene, index, progress=progress))
+    image = sharding.to_host(render(scene, index, progress=progress, mesh=mesh))
+    if not sharding.is_writer():
+        return 0
     save_image(output, image)
     if sys.stderr.isatty():
         print(f"wrote {output} ({camera.width}x{camera.height}, C = {scene.n_channels})",
