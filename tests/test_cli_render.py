@@ -115,7 +115,7 @@ class _FakeRender:
         self.ticks = ticks
         monkeypatch.setattr(sys.modules["diffhall.render"], "render", self)
 
-    def __call__(self, scene, camera, *, progress=None):
+    def __call__(self, scene, camera, *, progress=None, **options):
         self.calls.append((scene, camera, progress))
         if progress is not None:
             for done in range(1, self.ticks + 1):
