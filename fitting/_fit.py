@@ -123,7 +123,8 @@ def _solve(solver, fn, y0, args, max_steps, report):
         good_y = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.isfinite(loss), a, b),
                                         y, good_y)
         if report is not None:
-            jax.debug.callback(report, step + 1, loss, ordered=True)
+            # JAX orders callbacks on one device only; the steps are sequential anyway
+            jax.debug.callback(report, step + 1, loss, ordered=fn.mesh is None)
         history = history.at[step].set(loss)
         new_dynamic, _ = eqx.partition(state, eqx.is_array)
         return y, good_y, step + 1, new_dynamic, terminate, result, history
