@@ -71,24 +71,31 @@ def run_adam(start, target, free, expected, lr, max_steps, goal, check_every=10)
     jax.block_until_ready(y1)
     report(y)
     began = time.perf_counter()
-    error, steps = float("inf"), 0
+    error, steps, first = float("inf"), 0, {}
     for steps in range(1, max_steps + 1):
         y, state, loss = step(y, state)
         if steps % check_every == 0 or steps == max_steps:
             values = {k: np.asarray(v) for k, v in report(y).items()}
             error = max_rel_error(values, expected)
+            for level in (1e-2, 1e-3, 1e-4):
+                if error <= level and level not in first:
+                    first[level] = steps
             if error <= goal:
                 break
     return dict(lr=lr, steps=steps, warm_s=time.perf_counter() - began, error=error,
-                reached=error <= goal)
+                reached=error <= goal, first=first)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--width", type=int, default=128)
     parser.add_argument("--max-steps", type=int, default=100)
-    parser.add_argument("--adam-steps", type=int, default=2000)
-    parser.add_argument("--lrs", type=float, nargs="+", default=[3e-3, 1e-2, 3e-2, 1e-1])
+    parser.add_argument("--adam-steps", type=int, default=300)
+    parser.add_argument("--lrs", type=float, nargs="+", default=[1e-2, 3e-2, 1e-1])
+    parser.add_argument("--solvers", nargs="*",
+                        default=["levenberg-marquardt", "gauss-newton", "bfgs"])
+    parser.add_argument("--goal", type=float, default=None,
+                        help="Adam's target error (default: LM's final error)")
     args = parser.parse_args()
 
     build, true, start_values, free, _ = PROBLEMS["b_glass"]
@@ -101,19 +108,26 @@ def main() -> None:
     print(f"{'solver':<22}{'steps':>6}{'renders':>9}{'jacobians':>10}{'cold s':>9}"
           f"{'warm s':>9}{'max rel err':>13}  message")
     results = []
-    for solver in ("levenberg-marquardt", "gauss-newton", "bfgs"):
+    for solver in args.solvers:
         r = run_optimistix(start, target, free, expected, solver, args.max_steps)
         results.append(r)
         print(f"{solver:<22}{r['steps']:>6}{r['renders']:>9}{r['jacobians']:>10}"
               f"{r['cold_s']:>9.2f}{r['warm_s']:>9.2f}{r['error']:>13.2e}  {r['message']}",
               flush=True)
-    goal = max(results[0]["error"], 1e-6)
-    print(f"\nAdam (optax), goal: LM's final error {goal:.2e}, at most {args.adam_steps} steps")
-    print(f"{'lr':>8}{'steps':>7}{'warm s':>9}{'max rel err':>13}  reached")
+    if args.goal is not None:
+        goal = args.goal
+    elif results:
+        goal = results[0]["error"]
+    else:
+        goal = 1e-4
+    print(f"\nAdam (optax), goal: max rel err {goal:.2e}, at most {args.adam_steps} steps")
+    print(f"{'lr':>8}{'steps':>7}{'warm s':>9}{'max rel err':>13}  reached  "
+          "first step (checked every 10) with error <= 1e-2 / 1e-3 / 1e-4")
     for lr in args.lrs:
         r = run_adam(start, target, free, expected, lr, args.adam_steps, goal)
+        firsts = " / ".join(str(r["first"].get(level, "-")) for level in (1e-2, 1e-3, 1e-4))
         print(f"{lr:>8.0e}{r['steps']:>7}{r['warm_s']:>9.2f}{r['error']:>13.2e}  "
-              f"{'yes' if r['reached'] else 'no'}", flush=True)
+              f"{'yes' if r['reached'] else 'no':<7}  {firsts}", flush=True)
 
 
 if __name__ == "__main__":
