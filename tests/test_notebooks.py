@@ -9,6 +9,7 @@ recovering), so a notebook that runs is also a notebook whose claims hold.
 
 from __future__ import annotations
 
+import resource
 import time
 from pathlib import Path
 
@@ -25,6 +26,18 @@ TEST_ENV = {
     "MPLBACKEND": "module://matplotlib_inline.backend_inline",
 }
 TIME_LIMIT_S = 120.0  # per notebook, on a 2-core machine
+
+
+def _children_cpu_s() -> float:
+    """CPU seconds used by this process's finished children (the notebook kernels)."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def test_notebooks_exist():
+    names = [p.name for p in NOTEBOOKS]
+    for expected in ("01_hall_model.ipynb", "02_gradients.ipynb", "03_material_fitting.ipynb"):
+        assert expected in names
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
@@ -44,13 +57,14 @@ def test_notebook_runs(path, monkeypatch):
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(
         nb,
-        timeout=int(TIME_LIMIT_S * 2),
+        timeout=600,  # per cell: generous, the CPU-time check below is the budget
         kernel_name="python3",
         resources={"metadata": {"path": str(NOTEBOOK_DIR)}},
     )
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), _children_cpu_s()
     client.execute()  # raises CellExecutionError, naming the cell, on any error
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, _children_cpu_s() - start_cpu
+    print(f"{path.name}: {elapsed:.1f} s wall, {cpu:.1f} s kernel CPU")
     errors = [
         out for cell in nb.cells if cell.cell_type == "code" for out in cell.outputs
         if out.output_type == "error"
@@ -61,4 +75,6 @@ def test_notebook_runs(path, monkeypatch):
         for cell in nb.cells if cell.cell_type == "code" for out in cell.outputs
     )
     assert images > 0, f"{path.name} drew no figure"
-    assert elapsed < TIME_LIMIT_S, f"{path.name} took {elapsed:.0f} s"
+    # Wall time depends on whatever else the machine runs; the kernel's CPU time does
+    # not, and bounds the wall time of this (CPU-bound) work on an idle machine.
+    assert cpu < TIME_LIMIT_S, f"{path.name} used {cpu:.0f} s of CPU ({elapsed:.0f} s wall)"
