@@ -122,9 +122,11 @@ class Reference:
             s = math.sqrt(disc)
             return [-b - s, -b + s], margin
         denom = float(d @ obj["normal"])
+        # a ray (nearly) parallel to the plane: a crossing at a huge t, or none
+        margin = abs(denom)
         if denom == 0:
-            return [], math.inf
-        return [float((obj["point"] - o) @ obj["normal"]) / denom], math.inf
+            return [], margin
+        return [float((obj["point"] - o) @ obj["normal"]) / denom], margin
 
     def _nearest(self, o, d):
         """(t, object, outward normal) of the nearest hit at t > 0, or None."""

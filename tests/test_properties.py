@@ -7,6 +7,7 @@ test here recompiles it.
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 
@@ -15,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference as ref
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 import diffhall as dh
@@ -79,7 +80,13 @@ ETA = st.sampled_from([1.0, 1.33, 2.417]) | st.floats(0.3, 3.0)
 
 
 @st.composite
-def values(draw):
+def values(draw, clear_of_floor: bool = False):
+    """Random values for every material, light and medium parameter of SPEC.
+
+    ``clear_of_floor`` keeps directional lights at least ~6° off the floor's plane:
+    a shadow ray parallel to a plane crosses it at t ~ 1/cos or not at all, which
+    float32 cannot decide for cos below ~1e-7 (all of the image would be exempt).
+    """
     changes = {}
     for name in ("red", "chalk", "glass"):
         for field in ("k_dr", "k_sr", "k_st"):
@@ -99,6 +106,8 @@ def values(draw):
         w = draw(st.sampled_from([0.0, 1.0]))
         if w == 0.0 and max(map(abs, xyz)) < 0.1:
             xyz = [0.0, 1.0, 0.0]
+        if clear_of_floor and w == 0.0 and abs(xyz[1]) < 0.1 * max(map(abs, xyz)):
+            xyz[1] = math.copysign(0.1 * max(map(abs, xyz)), xyz[1])
         changes[f"lights.{i}.position"] = [*xyz, w]
         changes[f"lights.{i}.color"] = draw(COLOUR)
     return changes
@@ -115,6 +124,49 @@ def test_every_pixel_finite_and_nonnegative(scenes, changes):
     for name, term in terms.items():
         assert np.isfinite(term).all(), name
         assert (term >= 0).all(), name
+
+
+def spec_with(changes: dict) -> dict:
+    """SPEC with the values of ``changes`` (parameter paths, as scene.set takes them),
+    rounded to float32 as the float32 scene holds them (a draw like 1e-120 is 0 there)."""
+    spec = copy.deepcopy(SPEC)
+    for path, value in changes.items():
+        value = np.asarray(value, dtype=np.float32).astype(np.float64).tolist()
+        head, *rest = path.split(".")
+        if head == "materials":
+            name, field = rest
+            if field == "F_dr":
+                spec["materials"][name]["F_dr"]["checker"]["colors"] = value
+            else:
+                spec["materials"][name][field] = value
+        elif head == "lights":
+            spec["lights"][int(rest[0])][rest[1]] = value
+        else:
+            key = {"medium.eta": "medium_eta", "medium.T": "medium_T",
+                   "ambient.color": "ambient", "background": "background"}[path]
+            spec[key] = value
+    return spec
+
+
+# no shrinking: each example costs a reference render, and a failure prints its values
+@settings(max_examples=8, deadline=None, derandomize=True,
+          phases=[Phase.explicit, Phase.generate],
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(changes=values(clear_of_floor=True))
+def test_random_values_match_the_reference(scenes, changes):
+    """Any values on this structure render as SPEC.md says (see test_reference_images
+    for the tolerance and the exempt pixels)."""
+    scene = scenes[2]
+    for path, value in changes.items():
+        scene = scene.set(path, value)
+    image = image_of(terms_of(scene))
+    expected = ref.render(spec_with(changes))
+    exempt = expected["margin"] < MARGIN
+    assert exempt.mean() < 0.1
+    within = np.abs(image - expected["image"]) <= 3e-5 + 5e-4 * np.abs(expected["image"])
+    bad = np.argwhere(~(within.all(axis=-1) | exempt))
+    assert bad.size == 0, (f"{len(bad)} pixels differ, first {bad[:3].tolist()}: "
+                           f"{image[tuple(bad[0])]} vs {expected['image'][tuple(bad[0])]}")
 
 
 def test_degenerate_values_finite_and_nonnegative(scenes):
