@@ -10,8 +10,9 @@ up to ~5e-4. So a pixel agrees when
     |diffhall - reference| <= ATOL + RTOL |reference|,  ATOL = 3e-5, RTOL = 5e-4,
 
 with ATOL covering sums of ~20 terms near 0 (lobe flanks, Fresnel near 0). Measured
-on these scenes: at most 1.3e-5 (the n = 1000 mirrors), 3e-6 elsewhere. A wrong
-convention (a flipped normal, a wrong eta ratio, a missed crossing) shows as 1e-2.
+on these scenes: at most 5.3e-6 (1.3e-5 in an earlier framing of the n = 1000
+mirrors). A wrong convention (a flipped normal, a wrong eta ratio, a missed
+crossing) shows as 1e-2.
 
 Only pixels whose ray tree comes within MARGIN of a discontinuity are exempt (a
 silhouette, two surfaces at equal distance, a shadow edge, N·L = 0 with a specular
@@ -20,7 +21,7 @@ the reference as the decision's distance from switching relative to the rounding
 error of the quantity decided. 1e-4 is ~100x the float32 error of those quantities
 even after three bounces, so a pixel beyond it cannot flip; exempt pixels are
 counted, and the test fails if they are more than MAX_EXEMPT_FRACTION of the image
-(about 1-4 % are, on these scenes).
+(0-4.4 % are, on these scenes).
 """
 
 from __future__ import annotations
