@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 import diffhall as dh
+from diffhall import sharding
 
 from ._atomic import check_writable, write_text
 from ._fit import SOLVERS, fit
@@ -77,6 +78,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--save-scene", metavar="FITTED.toml", help="write the fitted scene file")
     p.add_argument("--plot", metavar="FIT.png",
                    help="write a figure: target, fit, |difference|, loss per step")
+    sharding.add_distributed_arguments(p)
     p.set_defaults(func=fit_command)
 
     d = subparsers.add_parser(
@@ -126,6 +128,7 @@ def _print_result(result) -> None:
 
 def fit_command(args: argparse.Namespace) -> int:
     """``diffhall fit``: load, check every input and output, fit, write the outputs."""
+    mesh = sharding.mesh_from_arguments(args)  # joins other processes before any JAX work
     scene = dh.load_scene(args.scene)
     output = check_writable(args.output, "-o")
     save_scene = check_writable(args.save_scene, "--save-scene") if args.save_scene else None
@@ -138,7 +141,10 @@ def fit_command(args: argparse.Namespace) -> int:
             scene.get(path)
         except dh.SceneError as err:
             raise dh.SceneError(f"--free {path}: {err}") from None
-    result = fit(scene, targets, args.free, solver=args.solver, max_steps=args.max_steps)
+    result = fit(scene, targets, args.free, solver=args.solver, max_steps=args.max_steps,
+                 mesh=mesh)
+    if not sharding.is_writer():
+        return 0
     _print_result(result)
     write_text(output, result.to_json())
     if save_scene is not None:
