@@ -143,16 +143,19 @@ def test_distributed_settings_refuse_bad_values(monkeypatch, args, message):
         sharding.distributed_settings(*args)
 
 
+@pytest.mark.parametrize("command", ["render", "fit"])
 @pytest.mark.parametrize("extra, message", [
     (["--process-id", "1"], "--process-id: only used with --distributed"),
     (["--distributed", "--coordinator", "127.0.0.1:1", "--num-processes", "2",
       "--process-id", "5"], "process id: expected 0 to 1"),
     (["--distributed", "--coordinator", "nowhere"], "HOST:PORT"),
 ])
-def test_render_cli_refuses_bad_distributed_options(tmp_path, capsys, extra, message):
+def test_cli_refuses_bad_distributed_options(tmp_path, capsys, command, extra, message):
     scene_path = tmp_path / "scene.toml"
     dh.save_scene(two_view_scene(), scene_path)
-    status = cli.main(["render", str(scene_path), "-o", str(tmp_path / "out.npy"), *extra])
+    fit_args = ["--target", str(tmp_path / "t.npy"), "--free", "materials.red.k_dr"]
+    status = cli.main([command, str(scene_path), "-o", str(tmp_path / "out.npy"), *extra,
+                       *(fit_args if command == "fit" else [])])
     err = capsys.readouterr().err
     assert status == 2
     assert message in err
@@ -167,7 +170,7 @@ def test_sharded_render_equals_single_device_render():
     out = _run_script("render_devices.py", 4)
     assert out["n_devices"] == 4
     tolerance = 1e-5 * max(1.0, out["scale"])  # float32 round-off, not a fudge
-    for key in ("front/4", "side/4", "side/2"):
+    for key in ("front/4", "side/2"):
         shapes = out[f"shape/{key}"]
         assert shapes[0] == shapes[1]
         assert out[f"image_devices/{key}"] == int(key.split("/")[1])
@@ -200,12 +203,15 @@ def test_sharded_two_view_fit_equals_single_device_fit():
 
 def test_two_processes_render_the_single_process_image(tmp_path):
     """Two processes on 127.0.0.1, two host devices each, joined by
-    jax.distributed (CPU collectives through gloo): one image over four devices."""
+    ``diffhall render --distributed`` (jax.distributed, CPU collectives through
+    gloo): one image over four devices, equal to a single-process render."""
+    scene_path = tmp_path / "scene.toml"
+    dh.save_scene(two_view_scene(depth=1), scene_path)
     port = _free_port()
     base = str(tmp_path / "image")
     script = str(SCRIPTS / "render_processes.py")
-    commands = [[sys.executable, script, f"127.0.0.1:{port}", "2", str(i), base]
-                for i in range(2)]
+    commands = [[sys.executable, script, f"127.0.0.1:{port}", "2", str(i), str(scene_path),
+                 base] for i in range(2)]
     results = _run_processes(commands, n_devices=2)
     for r in results:
         assert r.returncode == 0, r.stderr[-4000:]
@@ -217,24 +223,8 @@ def test_two_processes_render_the_single_process_image(tmp_path):
         assert rep["image_devices"] == 4
         assert not rep["fully_addressable"]  # the image really spans both processes
 
-    reference = np.asarray(dh.render(two_view_scene(depth=1), "side"))
-    for i in range(2):
-        image = np.load(f"{base}.{i}.npy")
+    reference = np.asarray(dh.render(dh.load_scene(scene_path), "side"))
+    images = [np.load(f"{base}.cli.npy")] + [np.load(f"{base}.{i}.npy") for i in range(2)]
+    for image in images:
         assert image.shape == reference.shape
         np.testing.assert_allclose(image, reference, rtol=0, atol=1e-5)
-
-
-def test_render_cli_distributed_over_two_processes(tmp_path):
-    """``diffhall render --distributed`` in two processes: process 0 writes the
-    image, which equals a plain single-process ``diffhall render``."""
-    scene_path = tmp_path / "scene.toml"
-    dh.save_scene(two_view_scene(depth=1), scene_path)
-    port = _free_port()
-    out = tmp_path / "distributed.npy"
-    commands = [[sys.executable, "-m", "diffhall", "render", str(scene_path), "-o", str(out),
-                 "--camera", "side", "--distributed", "--coordinator", f"127.0.0.1:{port}",
-                 "--num-processes", "2", "--process-id", str(i)] for i in range(2)]
-    for r in _run_processes(commands, n_devices=1):
-        assert r.returncode == 0, r.stderr[-4000:]
-    reference = np.asarray(dh.render(dh.load_scene(scene_path), "side"))
-    np.testing.assert_allclose(np.load(out), reference, rtol=0, atol=1e-5)

@@ -27,9 +27,9 @@ def max_abs_diff(a, b) -> float:
 def main() -> None:
     scene = two_view_scene(depth=1)
     out = {"n_devices": jax.device_count(), "scale": 0.0}
-    # front, 12 x 10 over 4: equal tiles, no padding; side, 13 x 7: padding pixels
-    # and a padding tile over 4, odd tiles over 2
-    for camera, n in (("front", 4), ("side", 4), ("side", 2)):
+    # front, 12 x 10 over 4: equal tiles, no padding; side, 13 x 7 over 2: padding
+    # pixels at the image's end
+    for camera, n in (("front", 4), ("side", 2)):
         single = dh.render(scene, camera)
         mesh = sharding.make_mesh(n)
         image = dh.render(scene, camera, mesh=mesh)

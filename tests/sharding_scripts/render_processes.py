@@ -1,37 +1,38 @@
-"""One of several processes joined by ``jax.distributed.initialize`` that render one
-image together, sharded over the devices of all of them.
+"""One of several processes that render one image together: ``diffhall render
+--distributed`` joins them with ``jax.distributed.initialize`` and splits the pixels
+over the devices of all of them; then the same render again through the library, to
+report how the image is spread.
 
-Usage: render_processes.py COORDINATOR NUM_PROCESSES PROCESS_ID OUT.npy
+Usage: render_processes.py COORDINATOR NUM_PROCESSES PROCESS_ID SCENE.toml OUT
 (each process with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``).
-Every process writes the whole image it fetched to OUT.npy with its id appended.
+The command line writes OUT.cli.npy (process 0 only); every process writes the
+whole image it fetched through the library to OUT.PROCESS_ID.npy and prints one
+JSON line.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from diffhall import sharding  # noqa: E402
+from diffhall import cli, sharding
 
 
 def main() -> None:
-    coordinator, num_processes, process_id, out = sys.argv[1:5]
-    sharding.initialize_distributed(coordinator, int(num_processes), int(process_id),
-                                    initialization_timeout=60)
+    coordinator, num_processes, process_id, scene_path, out = sys.argv[1:6]
+    status = cli.main(["render", scene_path, "-o", f"{out}.cli.npy", "--camera", "side",
+                       "--distributed", "--coordinator", coordinator,
+                       "--num-processes", num_processes, "--process-id", process_id])
+    if status != 0:
+        sys.exit(status)
+
     import jax
     import numpy as np
-    from _scenes import two_view_scene
 
     import diffhall as dh
 
-    scene = two_view_scene(depth=1)
-    mesh = sharding.make_mesh()
-    image = dh.render(scene, "side", mesh=mesh)
-    local = np.asarray(sharding.to_host(image))
-    np.save(f"{out}.{process_id}.npy", local)
+    image = dh.render(dh.load_scene(scene_path), "side", mesh=sharding.make_mesh())
+    np.save(f"{out}.{process_id}.npy", sharding.to_host(image))
     print(json.dumps({
         "process_index": jax.process_index(),
         "process_count": jax.process_count(),
