@@ -3,19 +3,42 @@
 All of these use the double-``where`` trick: the unsafe operation is fed a harmless
 input wherever its result is not wanted, because ``jnp.where`` alone still
 differentiates the untaken branch, and ``0 * inf`` there is NaN in the gradient.
+Values and derivatives (forward and reverse mode, float32 and float64) are finite
+for every finite input.
 
 Conventions where the true derivative is unbounded or undefined (SPEC.md §1):
 
-- ``safe_sqrt`` at 0: value 0, derivative 0 (the one-sided derivative is +inf).
-- ``safe_pow(x, n)`` for x <= 0: value 0 and derivative 0 in x and n (also n = 0).
-  For 0 < x < ``POW_FLOOR`` the base is floored there, so ``d/dx`` stays finite
-  for exponents below 1 (the true derivative grows without bound as x -> 0).
-- ``safe_normalize`` of a zero vector: the zero vector, derivative 0.
-- ``safe_div`` by 0: 0.
+- ``safe_sqrt`` at x <= 0: value 0, derivative 0 (at 0 the one-sided derivative is
+  +inf). This is the convention at a tangent hit on a sphere (discriminant 0) and,
+  through ``refract`` and ``fresnel_reflectance``, at the critical angle.
+- ``safe_norm`` and ``safe_normalize`` of a zero vector: 0 (the zero vector),
+  derivative 0. ``safe_div`` by 0: value 0, derivative 0 in both arguments.
+- ``safe_pow(x, n)`` = max(0, x)^n for x <= 0: value 0 and derivative 0 in x and n,
+  also at n = 0 (SPEC.md defines the value as 0 there, so this is exact for x < 0).
+  For 0 < x < ``POW_FLOOR`` the base is floored: value POW_FLOOR^n, derivative 0
+  in x. So d/dx = n x^(n-1) stays finite for n < 1 (at most n 1e30) and
+  d/dn = x^n log x stays bounded (|log POW_FLOOR| < 70) as x -> 0 with n -> 0,
+  where both grow without bound in truth. As T^dist it gives derivative 0 in T at
+  T = 0 (unbounded in truth for dist < 1). Large exponents (n >= 1e9) are fine: the
+  derivative is formed as n exp((n - 1) log x), never as inf * 0.
+- ``refract`` under total internal reflection: a harmless direction (-N) with
+  derivative 0 and ``exists`` False. At the critical angle itself the ray exists
+  (grazing along the surface) and its direction's derivative through the square
+  root is 0 by the ``safe_sqrt`` convention.
+- ``fresnel_reflectance``: R = 1 at and beyond the critical angle with derivative 0
+  (the one-sided derivative from the total-internal-reflection side; from the other
+  side it is unbounded). R = 0 with derivative 0 at eta_near = eta_far (exact for
+  cos_i > 0, where R has a double zero; at grazing R jumps from 1 to 0 there).
+- Where ``fresnel_reflectance`` clips cos_i to [0, 1], at N·V = 0 or 1 exactly, the
+  derivative is JAX's at a tie: the mean of the two one-sided ones.
+
+The renderer's other conventions (edges are not differentiated, a light's w and its
+distance carry no derivative) are listed in README.md, "Gradients".
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
@@ -56,9 +79,29 @@ def safe_div(a: Array, b: Array) -> Array:
 
 def safe_pow(x: Array, n: Array) -> Array:
     """max(0, x)^n: 0 wherever x <= 0 for every n >= 0 (n = 0 included)."""
+    return _pow(jnp.asarray(x), jnp.asarray(n))
+
+
+@jax.custom_jvp
+def _pow(x: Array, n: Array) -> Array:
     positive = x > 0
     base = jnp.where(positive, jnp.maximum(x, POW_FLOOR), 1.0)
     return jnp.where(positive, jnp.exp(n * jnp.log(base)), 0.0)
+
+
+@_pow.defjvp
+def _pow_jvp(primals, tangents):
+    # Differentiating exp(n log x) by the chain rule forms (dx / x) * n before the factor
+    # x^n: at x = POW_FLOOR and n > 3e8 that is inf (float32) times 0, NaN. Written as
+    # n x^(n-1) = n exp((n - 1) log x) the factor is one exp and never overflows.
+    x, n = primals
+    dx, dn = tangents
+    positive = x > 0
+    base = jnp.where(positive, jnp.maximum(x, POW_FLOOR), 1.0)
+    log_base = jnp.log(base)
+    value = jnp.where(positive, jnp.exp(n * log_base), 0.0)
+    d_dx = jnp.where(x > POW_FLOOR, n * jnp.exp((n - 1.0) * log_base), 0.0)
+    return value, d_dx * dx + value * log_base * dn
 
 
 def reflect(V: Array, N: Array) -> Array:
