@@ -215,7 +215,7 @@ def test_lights_on_the_planes_tangent_plane():
     assert split["ambient"][2].min() > 0.0  # the bottom row does see the plane
 
 
-@pytest.mark.parametrize("n", [0.0, 1000.0, 1e5])
+@pytest.mark.parametrize("n", [0.0, 1000.0, 1e5, 1e9])
 def test_exponents(n):
     scene = degenerate({"materials.glass.n": n, "materials.glass.n_t": n,
                         "materials.floor.n": n, "materials.floor.n_t": n})
@@ -287,7 +287,8 @@ def test_pow_of_zero(x64):
     """max(0, x)^n at x <= 0 is 0 for every n >= 0, with derivative 0 in x and in n
     (the function is 0 there); at n = 0 and x > 0 it is 1."""
     xs = [-1.0, 0.0, 1e-37, 1e-30, 1e-8, 0.5, 1.0]
-    ns = [0.0, 0.5, 1.0, 2.0, 1000.0, 1e5]
+    # 1e9 at x = 1e-30: the chain rule's (dx / x) * n overflows float32 before x^n = 0
+    ns = [0.0, 0.5, 1.0, 2.0, 1000.0, 1e5, 1e9]
     x, n = (_array(a) for a in np.meshgrid(xs, ns, indexing="ij"))
     value, (dx, dn), _ = _value_and_derivatives(jax.vmap(jax.vmap(safe_pow)), x, n)
     nonpositive = np.asarray(x) <= 0
