@@ -15,7 +15,8 @@ depth 3 unless overridden):
   a p x p solve, the reductions across devices included), and the host side of a
   fit (gathering J and r to one process, the SVD behind identifiability and
   std_err); and one whole warm Levenberg-Marquardt fit of --steps steps, whose
-  time less ``steps + 2`` Jacobians is the solver's own overhead.
+  time less the Jacobians and residual evaluations ``fit`` counts is left to the
+  solver's own work and the evaluations it does not count.
 
     python benchmarks/sharding_bench.py                     # 256 x 256, 1/2/4 devices
     python benchmarks/sharding_bench.py --size 64 --depth 1 # quicker
@@ -91,6 +92,8 @@ def worker(n_devices: int, size: int, depth: int | None, repeats: int, steps: in
     args = (start, targets, theta0)
     fn = _fit.Residuals(params, (0, 1), mesh)
     y0 = _params.initial_y(start, params, theta0)
+    residuals = jax.jit(lambda y, args: fn(y, args)[0])
+    out["residual_compile_s"], out["residual_s"] = _timed(lambda: residuals(y0, args), repeats)
     out["jacobian_compile_s"], out["jacobian_s"] = _timed(
         lambda: _fit._jacobian(fn, y0, args), repeats)
     r, J = _fit._jacobian(fn, y0, args)
@@ -125,7 +128,9 @@ def worker(n_devices: int, size: int, depth: int | None, repeats: int, steps: in
     out["fit_warm_s"] = time.perf_counter() - t0
     out["fit_steps"] = result.steps
     out["fit_jacobians"] = result.jacobians
-    out["fit_overhead_s"] = out["fit_warm_s"] - result.jacobians * out["jacobian_s"]
+    out["fit_renders"] = result.renders
+    out["fit_overhead_s"] = (out["fit_warm_s"] - result.jacobians * out["jacobian_s"]
+                             - result.renders * out["residual_s"])
     return out
 
 
@@ -171,12 +176,13 @@ def main(argv: list[str] | None = None) -> int:
     if "render_plain_s" in first:
         print(f"plain render (mesh=None): {first['render_plain_s']:.3f} s "
               f"(compile {first['render_plain_compile_s']:.1f} s)")
-    header = ("devices", "render s", "compile s", "jacobian s", "compile s",
-              "J^T J solve s", "gather+SVD s", "fit warm s", "steps", "fit - J s")
+    header = ("devices", "render s", "compile s", "residuals s", "jacobian s", "compile s",
+              "J^T J solve s", "gather+SVD s", "fit warm s", "steps", "rest of fit s")
     print(" | ".join(header))
     for row in rows:
         print(" | ".join([
             f"{row['devices']}", f"{row['render_s']:.3f}", f"{row['render_compile_s']:.1f}",
+            f"{row['residual_s']:.3f}",
             f"{row['jacobian_s']:.3f}", f"{row['jacobian_compile_s']:.1f}",
             f"{row['normal_equations_s'] * 1e3:.2f}e-3",
             f"{row['host_gather_svd_s'] * 1e3:.2f}e-3",
