@@ -91,8 +91,27 @@ def _loss_of_state(state: Any, m: int) -> Array:
 # The solve is compiled here rather than at the public entry point: ``fit`` itself
 # validates input and makes host-side decisions (which parameters the images
 # determine) between compiled pieces.
+_BARS: dict[int, Any] = {}
+"""Open progress bars by token. The step callback is this module's function, not a
+closure over the bar, so that it is the same static argument in every fit and showing
+a bar never recompiles a solve."""
+
+
+def _on_step(token, step, loss) -> None:
+    bar = _BARS.get(int(token))
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(loss):.3e}", refresh=False)
+
+
+def history_capacity(max_steps: int) -> int:
+    """The static length of the compiled loss history: a power of two >= max_steps, so
+    that max_steps itself is a traced value and changing it does not recompile."""
+    return max(128, 1 << (int(max_steps) - 1).bit_length())
+
+
 @eqx.filter_jit
-def _solve(solver, fn, y0, args, max_steps, report):
+def _solve(solver, fn, y0, args, max_steps, capacity, token):
     """Run ``solver`` from ``y0`` for at most ``max_steps`` steps (optimistix's loop)."""
     is_minimiser = isinstance(solver, optx.AbstractMinimiser)
     objective = _HalfSumOfSquares(fn) if is_minimiser else fn
@@ -104,7 +123,7 @@ def _solve(solver, fn, y0, args, max_steps, report):
     terminate, result = solver.terminate(objective, y0, args, options, state, tags)
     dynamic, static = eqx.partition(state, eqx.is_array)
     dtype = jax.tree_util.tree_leaves(y0)[0].dtype
-    history = jnp.zeros((max_steps,), dtype)
+    history = jnp.zeros((capacity,), dtype)
 
     def cond(carry):
         _, _, step, _, terminate, result, _ = carry
@@ -122,9 +141,9 @@ def _solve(solver, fn, y0, args, max_steps, report):
         # a step into non-finite residuals ends the solve; report the last finite point
         good_y = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.isfinite(loss), a, b),
                                         y, good_y)
-        if report is not None:
-            # JAX orders callbacks on one device only; the steps are sequential anyway
-            jax.debug.callback(report, step + 1, loss, ordered=fn.mesh is None)
+        # always called (a no-op without a bar): showing a bar or not is one program.
+        # JAX orders callbacks on one device only; the steps are sequential anyway
+        jax.debug.callback(_on_step, token, step + 1, loss, ordered=fn.mesh is None)
         history = history.at[step].set(loss)
         new_dynamic, _ = eqx.partition(state, eqx.is_array)
         return y, good_y, step + 1, new_dynamic, terminate, result, history
@@ -264,18 +283,17 @@ def fit(
     if y0:
         enabled = default_progress() if progress is None else bool(progress)
         bar = progress_bar(total=max_steps, desc=f"fit ({solver})", enabled=enabled)
-
-        def report(step, loss):
-            bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.3e}", refresh=False)
-
+        token = max(_BARS, default=0) + 1
+        if enabled:
+            _BARS[token] = bar
         try:
             y, steps, terminate, result, hist = _solve(
-                make_solver(solver, rtol=rtol, atol=atol), fn, y0, args, max_steps,
-                report if enabled else None,
+                make_solver(solver, rtol=rtol, atol=atol), fn, y0, args,
+                jnp.asarray(max_steps), history_capacity(max_steps), jnp.asarray(token),
             )
             steps = int(steps)
         finally:
+            _BARS.pop(token, None)
             bar.close()
         # a step that met non-finite residuals has no loss to record
         history = [float(v) for v in np.asarray(hist)[:steps] if np.isfinite(v)]

@@ -157,7 +157,8 @@ def test_undetermined_parameter_is_named_and_not_moved():
     result = fitting.fit(start_scene, dh.render(build(**true)),
                          free + ["materials.plastic.F_st"], progress=False)
     assert result.undetermined == ("materials.plastic.F_st",)
-    assert result.params["materials.plastic.F_st"] == pytest.approx([0.3, 0.5, 0.7], abs=0)
+    held = np.asarray(start_scene.get("materials.plastic.F_st"), dtype=float).tolist()
+    assert result.params["materials.plastic.F_st"] == held  # exactly, not nearly
     assert result.std_err["materials.plastic.F_st"] is None
     assert any("materials.plastic.F_st" in note and "start value" in note
                for note in result.notes)
@@ -265,3 +266,27 @@ def test_products_are_formed_only_when_both_factors_are_free():
     assert [p.name for p in both] == ["materials.clay.k_dr*F_dr"]
     one = _params.build_parameters(scene, ["materials.clay.F_dr", "materials.clay.k_sr"])
     assert [p.name for p in one] == ["materials.clay.F_dr", "materials.clay.k_sr"]
+
+
+@pytest.mark.parametrize("solver", ["dogleg", "bfgs"])
+def test_dogleg_and_bfgs_fit_too(solver):
+    build, true, start, free, _ = PROBLEMS["a_plastic"]
+    truth = build(**true)
+    result = fitting.fit(build(**start), dh.render(truth), free, solver=solver,
+                         max_steps=200, progress=False)
+    assert result.solver == solver
+    assert result.history[-1] < 1e-3 * result.history[0]
+    for path, value in expected_values(truth, free).items():
+        assert result.params[path] == pytest.approx(float(value), rel=1e-2), path
+
+
+def test_solver_messages_and_progress_bar(capsys):
+    build, true, start, free, _ = PROBLEMS["a_plastic"]
+    # the same compiled solve as the recovery test: max_steps is a traced value, and
+    # the progress callback a module-level function
+    result = fitting.fit(build(**start), dh.render(build(**true)), free,
+                         max_steps=2, progress=True)
+    assert not result.converged and result.steps == 2
+    assert "maximum number of steps" in result.message  # optimistix's own words
+    err = capsys.readouterr().err
+    assert "fit (levenberg-marquardt)" in err and "loss=" in err
