@@ -286,7 +286,7 @@ def test_dielectric_R_at_normal_incidence(eta):
                                         eta_far=jnp.asarray([[far]], jnp.float32))
         np.testing.assert_allclose(float(R[0, 0]), expected, rtol=1e-5)
     # matched indices are no interface: R = 0 at every angle
-    for cos_i in (1.0, 0.5, 0.01):
+    for cos_i in (1.0, 0.5, 0.01, 0.0):  # also exactly grazing, where sin_t² = 1
         V_i = jnp.asarray([[math.sqrt(1 - cos_i**2), 0.0, cos_i]], jnp.float32)
         same = hall.dielectric_reflectance(
             N=N, V=V_i, eta_near=jnp.asarray([[eta]], jnp.float32),
