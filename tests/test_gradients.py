@@ -135,7 +135,7 @@ def _central_differences(scene: dh.Scene, path: str) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def derivatives() -> Derivatives:
-    with jax.enable_x64(True):
+    with jax.enable_x64(True), jax.debug_nans(True):
         scene = gradient_scene()
         paths = parameter_paths(scene)
         params = {p: scene.get(p) for p in paths}

@@ -1,0 +1,141 @@
+"""Tiles: ``render(..., tile_size=k)`` traces the pixels k at a time (``lax.map`` over
+tiles, each under ``jax.checkpoint``). Cutting the image must change nothing: the
+image, its reverse-mode gradient and its forward-mode derivatives (also through
+:func:`diffhall.derivative_image`) equal the untiled ones.
+
+8 x 8 = 64 pixels in tiles of 24: three tiles, the last one padded with 8 pixels that
+wrap around and are cropped. The default tile size holds the whole image (one tile,
+no ``lax.map``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffhall as dh
+
+TILE = 24
+
+
+def tile_scene() -> dh.Scene:
+    """A red sphere and a glass sphere on a checker floor, one point light, depth 1."""
+    return dh.make_scene(
+        cameras=dh.make_camera([0.0, 1.0, 6.0], [0.0, 0.0, 0.0], 40.0, 8, 8),
+        materials={
+            "red": dict(k_dr=0.7, k_sr=0.3, n=20.0, F_dr=[0.9, 0.2, 0.1]),
+            "glass": dict(k_dr=0.05, k_sr=0.1, k_st=0.85, n=50.0, n_t=20.0, eta=1.52,
+                          T=[0.9, 0.95, 0.9]),
+            "floor": dict(k_dr=0.8, F_dr={"checker": {"colors": [[0.9, 0.9, 0.9],
+                                                                [0.2, 0.2, 0.2]],
+                                                     "size": 0.7}}),
+        },
+        objects=[
+            dict(type="sphere", center=[-0.8, 0.0, 0.0], radius=0.8, material="red"),
+            dict(type="sphere", center=[0.9, 0.0, 0.5], radius=0.7, material="glass"),
+            dict(type="plane", point=[0.0, -1.05, 0.0], normal=[0.0, 1.0, 0.0],
+                 material="floor"),
+        ],
+        lights=[dict(position=[4.0, 5.0, 5.0, 1.0], color=[1.0, 1.0, 1.0])],
+        ambient=0.1,
+        background=[0.05, 0.05, 0.1],
+        depth=1,
+    )
+
+
+@pytest.fixture(scope="module")
+def scene() -> dh.Scene:
+    return tile_scene()
+
+
+@pytest.fixture(autouse=True)
+def _debug_nans():
+    with jax.debug_nans(True):
+        yield
+
+
+def _derivatives_impl(scene, tangent, tile_size):
+    """The image, its forward derivative along ``tangent`` and the reverse-mode gradient
+    of sum(I²), from one linearisation of ``render`` (transposed for reverse mode)."""
+    image_of = lambda s: dh.render(s, tile_size=tile_size)
+    image, forward = jax.linearize(image_of, scene)
+    (gradient,) = jax.linear_transpose(forward, scene)(2 * image)
+    return image, forward(tangent), gradient
+
+
+_derivatives = jax.jit(_derivatives_impl, static_argnames="tile_size")
+
+
+def _ones(scene):
+    return jax.tree.map(jnp.ones_like, scene)
+
+
+def _only(scene, path, value):
+    """A tangent scene that is ``value`` at ``path`` and 0 everywhere else."""
+    return jax.tree.map(jnp.zeros_like, scene).set(path, value)
+
+
+def test_tiled_render_equals_untiled(scene):
+    untiled = np.asarray(dh.render(scene))
+    tiled = np.asarray(dh.render(scene, tile_size=TILE))
+    assert tiled.shape == untiled.shape == (8, 8, 3)
+    np.testing.assert_allclose(tiled, untiled, rtol=1e-6, atol=1e-7)
+    assert np.ptp(untiled) > 0.1  # an image with something in it
+
+
+def test_tiled_derivatives_equal_untiled(scene):
+    """Both modes with respect to every leaf (materials, lights, geometry, camera)."""
+    image_u, forward_u, grad_u = _derivatives(scene, _ones(scene), tile_size=dh.DEFAULT_TILE_SIZE)
+    image_t, forward_t, grad_t = _derivatives(scene, _ones(scene), tile_size=TILE)
+    np.testing.assert_allclose(image_t, image_u, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(forward_t, forward_u, rtol=1e-5,
+                               atol=1e-6 * float(jnp.abs(forward_u).max()))
+    for (path, u), t in zip(jax.tree_util.tree_leaves_with_path(grad_u),
+                            jax.tree.leaves(grad_t), strict=True):
+        scale = float(jnp.abs(u).max()) if u.size else 0.0
+        np.testing.assert_allclose(t, u, rtol=1e-5, atol=1e-6 * max(scale, 1.0),
+                                   err_msg=jax.tree_util.keystr(path))
+    assert float(jnp.abs(grad_u.materials.k_dr).min()) > 0.0  # gradients are not all 0
+
+
+def test_derivative_image_of_a_scalar(scene):
+    """dI/deta of the glass through tiles equals the untiled forward derivative."""
+    path = "materials.glass.eta"
+    image = dh.derivative_image(scene, path, tile_size=TILE)
+    assert image.shape == (8, 8, 3) and image.dtype == jnp.float32
+    _, expected, _ = _derivatives(scene, _only(scene, path, 1.0),
+                                  tile_size=dh.DEFAULT_TILE_SIZE)
+    np.testing.assert_allclose(image, expected, rtol=1e-5,
+                               atol=1e-6 * float(jnp.abs(expected).max()))
+    assert float(jnp.abs(image).max()) > 1e-3
+
+
+def test_derivative_image_per_component_and_along_a_direction(scene):
+    """A colour path: one image per channel, each the forward derivative along that
+    channel; along a direction, their weighted sum. F_dr of the red sphere enters the
+    image linearly, so central differences of any step are exact up to rounding."""
+    path = "materials.red.F_dr"
+    images = np.asarray(dh.derivative_image(scene, path, tile_size=TILE))
+    assert images.shape == (3, 8, 8, 3)
+    value = np.asarray(scene.get(path))
+    h = 0.05
+    for c in range(3):
+        step = np.eye(3)[c] * h
+        _, expected, _ = _derivatives(scene, _only(scene, path, np.eye(3)[c]),
+                                      tile_size=dh.DEFAULT_TILE_SIZE)
+        np.testing.assert_allclose(images[c], expected, rtol=1e-5, atol=1e-6)
+        up = np.asarray(dh.render(scene.set(path, value + step), tile_size=TILE))
+        down = np.asarray(dh.render(scene.set(path, value - step), tile_size=TILE))
+        np.testing.assert_allclose(images[c], (up - down) / (2 * h), rtol=1e-4, atol=1e-5)
+        assert images[c].max() > 0.1  # the red sphere is in view
+    direction = np.array([0.5, -1.0, 2.0])
+    along = dh.derivative_image(scene, path, direction=direction, tile_size=TILE)
+    np.testing.assert_allclose(along, np.tensordot(direction, images, axes=1),
+                               rtol=1e-5, atol=1e-6)
+
+
+def test_derivative_image_refuses_a_direction_of_the_wrong_shape(scene):
+    with pytest.raises(dh.SceneError, match="direction"):
+        dh.derivative_image(scene, "materials.red.F_dr", direction=[1.0, 2.0])
