@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from .images import srgb_encode
+
 DIVERGING_CMAP = "RdBu_r"
 """The colour map of derivative images: blue < 0 < red, white at 0."""
 
@@ -45,12 +47,6 @@ def _to_rgb(arr: np.ndarray) -> np.ndarray:
     return np.repeat(arr.mean(axis=-1, keepdims=True), 3, axis=-1)
 
 
-def srgb_encode(linear: Any) -> np.ndarray:
-    """The sRGB transfer function (IEC 61966-2-1) of linear values in [0, 1]."""
-    x = np.clip(np.asarray(linear, dtype=float), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-
-
 def tonemap(image: Any, *, exposure: float = 1.0, curve: str = "clip") -> np.ndarray:
     """Linear radiance (H, W, C) -> a displayable sRGB image (H, W, 3) in [0, 1].
 
@@ -64,7 +60,8 @@ def tonemap(image: Any, *, exposure: float = 1.0, curve: str = "clip") -> np.nda
     if curve == "reinhard":
         arr = np.maximum(arr, 0.0)
         arr = arr / (1.0 + arr)
-    return srgb_encode(arr)
+    # the same transfer function as save_image's PNGs, so the notebook shows what a PNG holds
+    return srgb_encode(np.clip(arr, 0.0, 1.0))
 
 
 def derivative_scale(derivative: Any, *, quantile: float = 0.99) -> float:
@@ -211,6 +208,5 @@ __all__ = [
     "image_grid",
     "show",
     "show_derivative",
-    "srgb_encode",
     "tonemap",
 ]

@@ -11,7 +11,8 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import diffhall as dh  # noqa: E402
-from diffhall.display import derivative_scale, srgb_encode  # noqa: E402
+from diffhall import srgb_encode  # noqa: E402
+from diffhall.display import derivative_scale  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -128,3 +129,12 @@ def test_derivative_grid_limits():
 def test_show_accepts_a_render(scene):
     fig = dh.show(dh.render(scene))
     assert fig.axes[0].images[0].get_array().shape == (16, 16, 3)
+
+
+def test_tonemap_shows_what_a_png_holds(tmp_path):
+    import imageio.v3 as iio
+
+    img = np.random.default_rng(2).uniform(0, 1.3, (5, 6, 3)).astype(np.float32)
+    dh.save_image(tmp_path / "img.png", img)
+    png = iio.imread(tmp_path / "img.png")[..., :3].astype(float)
+    np.testing.assert_allclose(png, np.round(dh.tonemap(img) * 255), atol=1.0)
