@@ -20,7 +20,9 @@ Conventions where the true derivative is unbounded or undefined (SPEC.md §1):
   d/dn = x^n log x stays bounded (|log POW_FLOOR| < 70) as x -> 0 with n -> 0,
   where both grow without bound in truth. As T^dist it gives derivative 0 in T at
   T = 0 (unbounded in truth for dist < 1). Large exponents (n >= 1e9) are fine: the
-  derivative is formed as n exp((n - 1) log x), never as inf * 0.
+  derivative is formed as n exp((n - 1) log x), never as inf * 0. Powers above
+  exp(``POW_LOG_CAP``) (a transmittance T > 1 over a long ray) are capped there, with
+  derivative 0, instead of overflowing to inf.
 - ``refract`` under total internal reflection: a harmless direction (-N) with
   derivative 0 and ``exists`` False. At the critical angle itself the ray exists
   (grazing along the surface) and its direction's derivative through the square
@@ -45,6 +47,11 @@ from jaxtyping import Array
 # Below this a positive pow base is floored. 1e-30 is representable in float32 and
 # keeps n * x^(n-1) finite there for every n >= 0 (at n = 0 the factor n is 0).
 POW_FLOOR = 1e-30
+# Above exp(POW_LOG_CAP) a power is capped (with derivative 0): only a base above 1 gets
+# there, i.e. a transmittance T > 1 (which SPEC.md allows) over a long ray, and
+# without the cap T^dist overflows float32 to inf. exp(40) ~ 2.4e17 leaves headroom
+# for the products the terms form with it.
+POW_LOG_CAP = 40.0
 
 
 def dot(a: Array, b: Array) -> Array:
@@ -86,7 +93,7 @@ def safe_pow(x: Array, n: Array) -> Array:
 def _pow(x: Array, n: Array) -> Array:
     positive = x > 0
     base = jnp.where(positive, jnp.maximum(x, POW_FLOOR), 1.0)
-    return jnp.where(positive, jnp.exp(n * jnp.log(base)), 0.0)
+    return jnp.where(positive, jnp.exp(jnp.minimum(n * jnp.log(base), POW_LOG_CAP)), 0.0)
 
 
 @_pow.defjvp
@@ -99,9 +106,13 @@ def _pow_jvp(primals, tangents):
     positive = x > 0
     base = jnp.where(positive, jnp.maximum(x, POW_FLOOR), 1.0)
     log_base = jnp.log(base)
-    value = jnp.where(positive, jnp.exp(n * log_base), 0.0)
-    d_dx = jnp.where(x > POW_FLOOR, n * jnp.exp((n - 1.0) * log_base), 0.0)
-    return value, d_dx * dx + value * log_base * dn
+    exponent = n * log_base
+    capped = exponent > POW_LOG_CAP
+    value = jnp.where(positive, jnp.exp(jnp.minimum(exponent, POW_LOG_CAP)), 0.0)
+    d_dx = jnp.where((x > POW_FLOOR) & ~capped,
+                     n * jnp.exp(jnp.minimum((n - 1.0) * log_base, POW_LOG_CAP)), 0.0)
+    d_dn = jnp.where(capped, 0.0, value * log_base)
+    return value, d_dx * dx + d_dn * dn
 
 
 def reflect(V: Array, N: Array) -> Array:

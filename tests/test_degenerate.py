@@ -241,6 +241,37 @@ def test_zero_transmittance():
     check(degenerate({"materials.glass.T": 0.0, "materials.floor.T": 0.0, "medium.T": 0.0}))
 
 
+def test_transmittance_above_one_over_long_rays():
+    """T > 1 (allowed by SPEC.md) over a long ray would overflow T^dist to inf: a
+    mirror floor reflects the camera rays up to a ceiling 1000 away through a medium
+    with T = 1.17 (1.17^1000 ~ 1e68). The capped power keeps everything finite."""
+    scene = dh.make_scene(
+        cameras=dh.make_camera([0.0, 1.0, 3.0], [0.0, 0.0, 0.0], 30.0, 3, 3),
+        materials={"mirror": dict(k_dr=0.5, k_sr=0.5), "ceiling": dict(k_dr=1.0)},
+        objects=[
+            dict(type="plane", point=[0.0, 0.0, 0.0], normal=[0.0, 1.0, 0.0],
+                 material="mirror"),
+            dict(type="plane", point=[0.0, 1000.0, 0.0], normal=[0.0, -1.0, 0.0],
+                 material="ceiling"),
+        ],
+        lights=[dict(position=[0.0, 10.0, 0.0, 1.0], color=1.0)],
+        ambient=0.1,
+        medium_T=1.17,
+        depth=1,
+    )
+    image, _, _ = check(scene)
+    # the reflected ceiling is amplified up to the cap, not to inf
+    assert float(image.max()) > 1e10
+
+
+def test_large_powers_are_capped_finitely():
+    """x^n with x > 1 and n log x far above the cap: finite value, derivatives 0."""
+    value, (dx, dn), _ = _value_and_derivatives(safe_pow, _array(1.17), _array(2000.0))
+    assert np.isfinite(np.asarray(value)) and float(value) == pytest.approx(np.exp(40.0),
+                                                                             rel=1e-5)
+    assert float(dx) == 0.0 and float(dn) == 0.0
+
+
 def test_every_ray_misses():
     """Looking up at the sky: the image is the background and only the background has a
     derivative (1 per pixel and channel)."""
