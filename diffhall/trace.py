@@ -260,12 +260,17 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
     subtree. One ``lax.scan`` step traces one node of the tree for all N rays, so the
     compiled program holds the tree's body once, whatever the depth.
     """
-    geom = Geometry(scene.spheres.center, scene.spheres.radius,
-                    scene.planes.point, scene.planes.normal)
-    table = object_table(scene)
     dtype = o.dtype
     C = scene.n_channels
     n = o.shape[0]
+    if not scene.spheres.material and not scene.planes.material:
+        # nothing to hit: every ray sees the background
+        zeros = jnp.zeros((n, C), dtype)
+        return {**{k: zeros for k in TERMS},
+                "background": jnp.broadcast_to(scene.background, (n, C)).astype(dtype)}
+    geom = Geometry(scene.spheres.center, scene.spheres.radius,
+                    scene.planes.point, scene.planes.normal)
+    table = object_table(scene)
     schedule = _tree_schedule(scene.depth)
     n_nodes = len(schedule["node"])
     one = jnp.ones((n, 1), dtype)

@@ -24,3 +24,16 @@ def test_get_set_roundtrip(scene):
     s3 = scene.set("materials.floor.F_dr", [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     assert s3.get("materials.floor.F_dr").shape == (2, 3)
     assert scene.get("materials.red.F_dr").shape == (3,)
+
+
+def test_empty_scenes_render():
+    """No objects: every pixel is the background. No lights: only ambient light."""
+    cam = dh.make_camera([0.0, 0.0, 5.0], [0.0, 0.0, 0.0], 40.0, 4, 3)
+    empty = dh.make_scene(cameras=cam, materials={}, objects=[], background=[0.1, 0.2, 0.3])
+    img = np.asarray(dh.render(empty))
+    np.testing.assert_array_equal(img, np.broadcast_to(np.float32([0.1, 0.2, 0.3]), (3, 4, 3)))
+    dark = dh.make_scene(
+        cameras=cam, materials={"grey": dict(k_dr=0.5)}, ambient=0.2,
+        objects=[dict(type="sphere", center=[0.0, 0.0, 0.0], radius=10.0, material="grey")],
+    )
+    np.testing.assert_allclose(np.asarray(dh.render(dark)), 0.1, rtol=1e-6)
