@@ -70,11 +70,18 @@ def _subprocess_json(args: list[str], timeout: float) -> dict:
     return json.loads(lines[-1])
 
 
-def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout) -> dict:
+def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=None) -> dict:
     results = []
+
+    def keep(r):  # each finished case is on disk at once, so a long run loses nothing
+        results.append(r)
+        if partial is not None:
+            partial.write_text(json.dumps({"results": results, "partial": True}, indent=1))
+
     plan = [(c, s) for s in sizes for c in cases if c != "fit"]
     if "fit" in cases:
-        plan.append(("fit", 128 if 128 in sizes else min(sizes)))
+        # issue 8 asks for the fit at 128²; smaller only when every size is smaller
+        plan.append(("fit", 128 if max(sizes) >= 128 else max(sizes)))
     for case, size in plan:
         args = ["benchmarks.cases", case, str(size), "--repeats", str(repeats),
                 "--scene", str(scene)]
@@ -83,7 +90,7 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout) -> dict:
         r.setdefault("case", case)
         r.setdefault("size", size)
         r["emitters"] = "default"
-        results.append(r)
+        keep(r)
     if legacy_size:
         # the same cases compiled with XLA:CPU's legacy (non-MLIR) fusion emitters
         for case in ("forward", "gradient"):
@@ -95,7 +102,7 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout) -> dict:
             r.setdefault("case", case)
             r.setdefault("size", legacy_size)
             r["emitters"] = "legacy"
-            results.append(r)
+            keep(r)
     peer_result = None
     if peer:
         peer_size = 256 if 256 in sizes else max(sizes)
@@ -246,8 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         p.error(f"unknown cases: {', '.join(sorted(unknown))}")
     started = time.time()
+    a.out.parent.mkdir(parents=True, exist_ok=True)
     report = run_all(sizes, cases, a.repeats, a.scene, not a.no_peer, a.legacy_size,
-                     a.timeout)
+                     a.timeout, partial=a.out)
     report = summarise(report)
     report["machine"] = dict(platform=platform.platform(), python=platform.python_version(),
                              cpus=os.cpu_count(), load_average=os.getloadavg())
