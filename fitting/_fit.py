@@ -124,13 +124,15 @@ def _solve(solver, fn, y0, args, max_steps, capacity, token):
     dynamic, static = eqx.partition(state, eqx.is_array)
     dtype = jax.tree_util.tree_leaves(y0)[0].dtype
     history = jnp.zeros((capacity,), dtype)
+    # y after each step (y is small: one entry per fitted coordinate)
+    y_history = jax.tree_util.tree_map(lambda a: jnp.zeros((capacity, *a.shape), a.dtype), y0)
 
     def cond(carry):
-        _, _, step, _, terminate, result, _ = carry
+        _, _, step, _, terminate, result, _, _ = carry
         return (step < max_steps) & ~terminate & (result == optx.RESULTS.successful)
 
     def body(carry):
-        y, good_y, step, dynamic, _, _, history = carry
+        y, good_y, step, dynamic, _, _, history, y_history = carry
         state = eqx.combine(static, dynamic)
         y, state, _ = solver.step(objective, y, args, options, state, tags)
         terminate, result = solver.terminate(objective, y, args, options, state, tags)
@@ -145,17 +147,19 @@ def _solve(solver, fn, y0, args, max_steps, capacity, token):
         # JAX orders callbacks on one device only; the steps are sequential anyway
         jax.debug.callback(_on_step, token, step + 1, loss, ordered=fn.mesh is None)
         history = history.at[step].set(loss)
+        y_history = jax.tree_util.tree_map(lambda h, a: h.at[step].set(a), y_history, y)
         new_dynamic, _ = eqx.partition(state, eqx.is_array)
-        return y, good_y, step + 1, new_dynamic, terminate, result, history
+        return y, good_y, step + 1, new_dynamic, terminate, result, history, y_history
 
-    carry = (y0, y0, jnp.array(0), dynamic, terminate, result, history)
-    _, y, steps, dynamic, terminate, result, history = jax.lax.while_loop(cond, body, carry)
+    carry = (y0, y0, jnp.array(0), dynamic, terminate, result, history, y_history)
+    _, y, steps, dynamic, terminate, result, history, y_history = jax.lax.while_loop(
+        cond, body, carry)
     result = optx.RESULTS.where(
         (result == optx.RESULTS.successful) & ~terminate,
         optx.RESULTS.nonlinear_max_steps_reached,
         result,
     )
-    return y, steps, terminate, result, history
+    return y, steps, terminate, result, history, y_history
 
 
 @eqx.filter_jit
@@ -280,6 +284,7 @@ def fit(
         y0 = _params.initial_y(scene, active, theta0)
 
     history: list[float] = []
+    y_history = None
     if y0:
         enabled = default_progress() if progress is None else bool(progress)
         bar = progress_bar(total=max_steps, desc=f"fit ({solver})", enabled=enabled)
@@ -287,7 +292,7 @@ def fit(
         if enabled:
             _BARS[token] = bar
         try:
-            y, steps, terminate, result, hist = _solve(
+            y, steps, terminate, result, hist, y_history = _solve(
                 make_solver(solver, rtol=rtol, atol=atol), fn, y0, args,
                 jnp.asarray(max_steps), history_capacity(max_steps), jnp.asarray(token),
             )
@@ -331,6 +336,7 @@ def fit(
             _blank(result_std, path, flat)
     notes = _params.product_notes(params) + start_check.notes + [
         f"{n} (at the solution: its value there is not reliable)" for n in end_check.notes]
+    param_history = _param_history(params, scene, y_history, len(history), theta0)
     fitted_scene = scene
     for path, value in result_values.items():  # in the reported gauge, max(F) = 1
         fitted_scene = fitted_scene.set(path, jnp.asarray(value, dtype=scene.ambient.dtype))
@@ -345,6 +351,7 @@ def fit(
         converged=bool(converged),
         solver=solver,
         history=tuple(history),
+        param_history=param_history,
         undetermined=tuple(undetermined),
         message=message,
         notes=tuple(notes),
@@ -362,6 +369,17 @@ def _coordinate_index(params: Sequence[_params.Parameter]) -> list[tuple[str, in
     for p in sorted(params, key=lambda p: p.name):
         names = p.coordinate_names()
         out += [(p.name, i, names[i] if len(names) > 1 else p.name) for i in p.fitted]
+    return out
+
+
+def _param_history(params, scene, y_history, steps, theta0) -> dict[str, list]:
+    """Each reported value (by path, in the result's gauge) after each solver step."""
+    out: dict[str, list] = {path: [] for p in params for path in p.paths}
+    for k in range(steps if y_history is not None else 0):
+        y_k = jax.tree_util.tree_map(lambda h, k=k: to_host(h)[k], y_history)
+        values = _params.reported_values(scene, params, y_k, theta0)
+        for path in out:
+            out[path].append(np.asarray(values[path], dtype=float).tolist())
     return out
 
 

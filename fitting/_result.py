@@ -20,7 +20,8 @@ class FitResult(eqx.Module):
     images do not determine the value. Where both a k and its F were freed they are
     reported with max(F) = 1 (a line in ``notes`` says so). ``loss`` is the mean
     squared residual over every pixel and channel of every target; ``history`` the
-    loss after each solver step.
+    loss after each solver step and ``param_history`` each parameter's value after each
+    step (its path through the fit; not part of RESULT.json).
     """
 
     scene: dh.Scene  # the fitted scene
@@ -32,6 +33,7 @@ class FitResult(eqx.Module):
     converged: bool  # the solver met its tolerances
     solver: str  # the solver's name
     history: tuple[float, ...]  # loss after each step
+    param_history: dict[str, list]  # each reported value by path after each step
     undetermined: tuple[str, ...]  # paths (or path[i]) the images do not determine
     message: str  # the solver's own message (optimistix's result text)
     notes: tuple[str, ...]  # the gauge of products, what was held and why

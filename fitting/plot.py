@@ -72,15 +72,16 @@ def plot_fit(
     ax.set_xlabel("step")
     ax.set_ylabel("loss (mean squared residual)")
     ax.set_title(f"{result.solver}: {result.steps} steps", fontsize=9)
-    axes[-1, 1].axis("off")
+    _plot_parameter_paths(axes[-1, 1], result)
     axes[-1, 2].axis("off")
     fig.tight_layout()
-    lines = [f"{p} = {_short(v)} ± {_short(result.std_err.get(p))}"
+    # two lines a parameter: the third column is narrow
+    lines = [f"{p}\n  = {_short(v)} ± {_short(result.std_err.get(p))}"
              for p, v in result.params.items()]
     lines += [f"undetermined: {p}" for p in result.undetermined]
     # a figure text, not an axes: tight_layout would shrink the images to fit long lines
-    box = axes[-1, 1].get_position()
-    fig.text(box.x0, box.y1, "\n".join(lines), va="top", ha="left", fontsize=7,
+    box = axes[-1, 2].get_position()
+    fig.text(box.x0, box.y1, "\n".join(lines), va="top", ha="left", fontsize=6,
              family="monospace")
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower() or "png"
@@ -89,3 +90,25 @@ def plot_fit(
             fig.savefig(tmp, format=fmt, dpi=110)
     finally:
         plt.close(fig)
+
+
+def _plot_parameter_paths(ax, result: FitResult) -> None:
+    """Each fitted value's path over the steps, relative to where it ended (1 = the fit),
+    so parameters of different units share one axis."""
+    for path, steps in result.param_history.items():
+        values = np.asarray(steps, dtype=float).reshape(len(steps), -1)
+        if not len(values):
+            continue
+        final = values[-1]
+        for c in range(values.shape[1]):
+            if final[c] == 0:
+                continue
+            label = path if values.shape[1] == 1 else f"{path}[{c}]"
+            ax.plot(range(1, len(values) + 1), values[:, c] / final[c], marker=".",
+                    markersize=3, label=label)
+    ax.axhline(1.0, color="grey", lw=0.5)
+    ax.set_xlabel("step")
+    ax.set_ylabel("value / fitted value")
+    ax.set_title("parameter paths", fontsize=9)
+    if ax.lines[:-1]:
+        ax.legend(fontsize=5, loc="best")

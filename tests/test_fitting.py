@@ -148,6 +148,11 @@ def test_recovers_noise_free_parameters(problem, solver):
     assert result.loss < 1e-8
     assert len(result.history) == result.steps and result.history[-1] == pytest.approx(
         result.loss, rel=1e-2, abs=1e-10)
+    # each parameter's path has one value per step and ends at its fitted value
+    for path in free:
+        steps = np.asarray(result.param_history[path])
+        assert len(steps) == result.steps
+        np.testing.assert_allclose(steps[-1], result.params[path], rtol=1e-5)
 
 
 def test_undetermined_parameter_is_named_and_not_moved():
