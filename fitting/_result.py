@@ -67,16 +67,17 @@ class FitResult(eqx.Module):
                  f"{'converged' if self.converged else 'NOT converged'} ({self.message})"]
         for path, value in self.params.items():
             std = self.std_err.get(path)
-            lines.append(f"  {path} = {_fmt(value)}  ± {_fmt(std)}")
+            lines.append(f"  {path} = {format_value(value)}  ± {format_value(std)}")
         for path in self.undetermined:
             lines.append(f"  undetermined: {path}")
         lines += [f"  note: {n}" for n in self.notes]
         return "\n".join(lines)
 
 
-def _fmt(value: Any) -> str:
+def format_value(value: Any, digits: int = 6) -> str:
+    """A reported value or std_err as text: a float, a (nested) list, or undetermined."""
     if value is None:
         return "undetermined"
     if isinstance(value, list):
-        return "[" + ", ".join(_fmt(v) for v in value) + "]"
-    return f"{value:.6g}"
+        return "[" + ", ".join(format_value(v, digits) for v in value) + "]"
+    return f"{value:.{digits}g}"

@@ -19,7 +19,7 @@ from diffhall import sharding
 
 from ._atomic import check_writable, write_text
 from ._fit import SOLVERS, fit
-from ._result import _fmt
+from ._result import format_value
 
 _FIT_DESCRIPTION = """\
 Fit scene parameters to target images.
@@ -211,9 +211,9 @@ def demo_command(args: argparse.Namespace) -> int:
     width = max(len(p) for p in DEMO_FREE)
     print(f"\n{'parameter':<{width}}  {'true':<24}  {'start':<24}  fitted ± std_err")
     for path in DEMO_FREE:
-        print(f"{path:<{width}}  {_fmt(true_values[path].tolist()):<24}  "
-              f"{_fmt(result.start[path]):<24}  {_fmt(result.params[path])} "
-              f"± {_fmt(result.std_err[path])}")
+        print(f"{path:<{width}}  {format_value(true_values[path].tolist()):<24}  "
+              f"{format_value(result.start[path]):<24}  {format_value(result.params[path])} "
+              f"± {format_value(result.std_err[path])}")
     print("(true values of a k and its F are shown in the fit's gauge, max(F) = 1)")
     for note in result.notes:
         print(f"note: {note}")

@@ -13,7 +13,7 @@ import numpy as np
 import diffhall as dh
 
 from ._atomic import atomic_output
-from ._result import FitResult
+from ._result import FitResult, format_value
 
 
 def _display(image: np.ndarray) -> np.ndarray:
@@ -27,11 +27,7 @@ def _display(image: np.ndarray) -> np.ndarray:
 
 
 def _short(value: Any) -> str:
-    if value is None:
-        return "undetermined"
-    if isinstance(value, list):
-        return "[" + ", ".join(_short(v) for v in value) + "]"
-    return f"{value:.4g}"
+    return format_value(value, digits=4)
 
 
 def plot_fit(
