@@ -3,26 +3,10 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float
 
 from .safe import safe_normalize
 from .scene import Camera
-
-
-def sample_points(width: int, height: int, spp: int) -> np.ndarray:
-    """Image-plane points (px, py), pixel-major: shape (height * width * spp, 2).
-
-    Pixel (c, r) averages the k × k points (c + (a + 0.5)/k, r + (b + 0.5)/k).
-    Static (NumPy): it depends only on the image's structure.
-    """
-    k = int(round(spp**0.5))
-    offsets = (np.arange(k) + 0.5) / k
-    a, b = np.meshgrid(offsets, offsets, indexing="xy")
-    sub = np.stack([a.ravel(), b.ravel()], axis=-1)  # (spp, 2)
-    r, c = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    pix = np.stack([c.ravel(), r.ravel()], axis=-1).astype(float)  # (H*W, 2)
-    return (pix[:, None, :] + sub[None, :, :]).reshape(-1, 2)
 
 
 def camera_basis(camera: Camera) -> tuple[Array, Array, Array]:
