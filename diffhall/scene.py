@@ -182,7 +182,7 @@ class Scene(eqx.Module):
                     f"{path}: expected a value of shape {target_shape}, got {value.shape}"
                 ) from None
         new = old.at[index].set(value)
-        if where is _material_field("F_dr") and not self.materials.checker[index[0]]:
+        if where is _MATERIAL_WHERE["F_dr"] and not self.materials.checker[index[0]]:
             # a plain F_dr lives in slot 0; keep slot 1 equal so files and reprs stay tidy
             new = new.at[index[0], 1].set(value)
         return eqx.tree_at(where, self, new)
@@ -205,10 +205,6 @@ class Scene(eqx.Module):
         for cam in self.cameras:
             out += [f"cameras.{cam.name}.{f}" for f in ("eye", "look_at", "up", "fov")]
         return out
-
-
-def _material_field(field: str):
-    return _MATERIAL_WHERE[field]
 
 
 _MATERIAL_WHERE = {f: (lambda s, f=f: getattr(s.materials, f)) for f in MATERIAL_FIELDS}
