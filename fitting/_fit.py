@@ -375,8 +375,11 @@ def _coordinate_index(params: Sequence[_params.Parameter]) -> list[tuple[str, in
 def _param_history(params, scene, y_history, steps, theta0) -> dict[str, list]:
     """Each reported value (by path, in the result's gauge) after each solver step."""
     out: dict[str, list] = {path: [] for p in params for path in p.paths}
-    for k in range(steps if y_history is not None else 0):
-        y_k = jax.tree_util.tree_map(lambda h, k=k: to_host(h)[k], y_history)
+    if y_history is None:
+        return out
+    y_history = jax.tree_util.tree_map(to_host, y_history)  # one gather, not one a step
+    for k in range(steps):
+        y_k = jax.tree_util.tree_map(lambda h, k=k: h[k], y_history)
         values = _params.reported_values(scene, params, y_k, theta0)
         for path in out:
             out[path].append(np.asarray(values[path], dtype=float).tolist())
