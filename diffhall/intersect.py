@@ -1,130 +1,133 @@
 """Ray–primitive intersection: nearest hits and shadow-ray crossings.
 
-Rays are batched on the leading axis; primitives are few, so each ray is tested
-against all of them (brute force). A miss is ``inf`` in the comparisons, never a
-Python ``if``; the values that flow on are guarded so that misses stay finite.
+Rays are a batch of ``Vec3`` (one array per component, see :mod:`diffhall.vec`);
+primitives are few and their number static, so each ray is tested against each
+of them in an unrolled loop (brute force) that XLA fuses into one pass over the
+rays. A miss is ``inf`` in the comparisons, never a Python ``if``; the values
+that flow on are guarded so that misses stay finite.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from .safe import dot, safe_div, safe_normalize, safe_sqrt
+from .vec import Vec3, select
 
 # Secondary and shadow rays start this far off the surface (SPEC.md §1).
 RAY_OFFSET = 1e-4
 
 
-class Geometry:
-    """The scene's primitives as flat arrays: spheres first, then planes.
+@dataclasses.dataclass
+class Primitive:
+    """One sphere (``center``, ``radius``) or plane (``point``, unit outward ``normal``)."""
 
-    A plain container built inside the traced render, not a pytree leaf holder.
-    """
-
-    def __init__(self, center, radius, point, normal):
-        self.center = center  # (S, 3)
-        self.radius = radius  # (S,)
-        self.point = point  # (P, 3)
-        self.normal = safe_normalize(normal)  # (P, 3), unit outward normals
-        self.n_spheres = center.shape[0]
-        self.n_planes = point.shape[0]
-        self.n_objects = self.n_spheres + self.n_planes
+    is_sphere: bool
+    center: Vec3 | None = None  # a sphere's centre (scalar components)
+    radius: Array | None = None  # a sphere's radius
+    point: Vec3 | None = None  # a point on a plane
+    normal: Vec3 | None = None  # a plane's unit outward normal
 
 
-def sphere_roots(
-    o: Float[Array, "N 3"], d: Float[Array, "N 3"], center: Float[Array, "S 3"],
-    radius: Float[Array, " S"],
-) -> tuple[Array, Array, Array]:
+def primitives(scene) -> list[Primitive]:
+    """The scene's primitives in object order: spheres first, then planes."""
+    out = [Primitive(True, center=Vec3.of(c), radius=r)
+           for c, r in zip(scene.spheres.center, scene.spheres.radius)]
+    out += [Primitive(False, point=Vec3.of(p), normal=safe_normalize(Vec3.of(n)))
+            for p, n in zip(scene.planes.point, scene.planes.normal)]
+    return out
+
+
+def sphere_roots(o: Vec3, d: Vec3, center: Vec3, radius: Array) -> tuple[Array, Array, Array]:
     """Both roots t0 <= t1 of |o + t d - c| = r for unit d, and whether they exist."""
-    oc = o[:, None, :] - center[None, :, :]
-    b = jnp.sum(oc * d[:, None, :], axis=-1)
-    c = jnp.sum(oc * oc, axis=-1) - radius[None, :] ** 2
+    oc = o - center
+    b = dot(oc, d)
+    c = dot(oc, oc) - radius**2
     disc = b * b - c
     s = safe_sqrt(disc)
     return -b - s, -b + s, disc >= 0
 
 
-def plane_root(
-    o: Float[Array, "N 3"], d: Float[Array, "N 3"], point: Float[Array, "P 3"],
-    normal: Float[Array, "P 3"],
-) -> tuple[Array, Array]:
+def plane_root(o: Vec3, d: Vec3, point: Vec3, normal: Vec3) -> tuple[Array, Array]:
     """The root t of (o + t d - p)·n = 0, and whether it exists (d not parallel)."""
-    denom = d @ normal.T
-    num = jnp.sum(point * normal, axis=-1)[None, :] - o @ normal.T
-    return safe_div(num, denom), denom != 0
+    denom = dot(d, normal)
+    return safe_div(dot(point - o, normal), denom), denom != 0
 
 
+def first_root(prim: Primitive, o: Vec3, d: Vec3) -> tuple[Array, Array]:
+    """The nearest root at t > 0 of one primitive (a sphere's far side from inside)."""
+    if prim.is_sphere:
+        t0, t1, ok = sphere_roots(o, d, prim.center, prim.radius)
+        # the near root if it lies ahead, else the far one (a ray inside the sphere)
+        t = jnp.where(t0 > 0, t0, t1)
+    else:
+        t, ok = plane_root(o, d, prim.point, prim.normal)
+    return t, ok & (t > 0)
+
+
+@dataclasses.dataclass
 class Hit:
     """The nearest hit of each ray."""
 
-    def __init__(self, hit, t, onehot, P, N_out):
-        self.hit: Bool[Array, " N"] = hit  # the ray hit something
-        self.t: Float[Array, " N"] = t  # distance to the hit; 0 where it missed
-        self.onehot: Float[Array, "N O"] = onehot  # which object was hit
-        self.P: Float[Array, "N 3"] = P  # hit point (the origin where it missed)
-        self.N_out: Float[Array, "N 3"] = N_out  # outward unit normal at P
+    hit: Bool[Array, " N"]  # the ray hit something
+    t: Float[Array, " N"]  # distance to the hit; 0 where it missed
+    index: Int[Array, " N"]  # which object was hit (-1 where it missed)
+    P: Vec3  # hit point (the origin where it missed)
+    N_out: Vec3  # outward unit normal at P (0 where it missed)
 
 
-def nearest_hit(geom: Geometry, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> Hit:
+def nearest_hit(prims: list[Primitive], o: Vec3, d: Vec3) -> Hit:
     """The nearest surface at t > 0 along each ray (spheres seen from inside included)."""
-    ts, roots = [], []
-    if geom.n_spheres:
-        t0, t1, ok = sphere_roots(o, d, geom.center, geom.radius)
-        # the near root if it lies ahead, else the far one (a ray inside the sphere)
-        t_s = jnp.where(t0 > 0, t0, t1)
-        roots.append(ok & (t_s > 0))
-        ts.append(t_s)
-    if geom.n_planes:
-        t_p, ok = plane_root(o, d, geom.point, geom.normal)
-        roots.append(ok & (t_p > 0))
-        ts.append(t_p)
-    t_all = jnp.concatenate(ts, axis=-1)
-    ok_all = jnp.concatenate(roots, axis=-1)
-    t_cmp = jnp.where(ok_all, t_all, jnp.inf)
-    index = jnp.argmin(t_cmp, axis=-1)
-    hit = jnp.isfinite(jnp.min(t_cmp, axis=-1))
-    onehot = (jnp.arange(geom.n_objects)[None, :] == index[:, None]) & hit[:, None]
-    onehot = onehot.astype(o.dtype)
-    t = jnp.sum(onehot * jnp.where(ok_all, t_all, 0.0), axis=-1)
-    P = o + t[:, None] * d
-    S = geom.n_spheres
-    if geom.n_spheres and geom.n_planes:
-        on_sphere = jnp.sum(onehot[:, :S], axis=-1, keepdims=True) > 0
-        N_sphere = safe_normalize(P - onehot[:, :S] @ geom.center)
-        N_plane = onehot[:, S:] @ geom.normal
-        N_out = jnp.where(on_sphere, N_sphere, N_plane)
-    elif geom.n_spheres:
-        N_out = safe_normalize(P - onehot @ geom.center)
-    else:
-        N_out = onehot @ geom.normal
-    return Hit(hit, t, onehot, P, N_out)
+    t_best = jnp.full(jnp.broadcast_shapes(*(a.shape for a in (*o, *d))), jnp.inf,
+                      dtype=jnp.result_type(o.x, d.x))
+    index = jnp.full(t_best.shape, -1)
+    for k, prim in enumerate(prims):
+        t, ok = first_root(prim, o, d)
+        # strict: on a tie the first object keeps the hit
+        closer = ok & (t < t_best)
+        t_best = jnp.where(closer, t, t_best)
+        index = jnp.where(closer, k, index)
+    hit = index >= 0
+    t = jnp.where(hit, t_best, 0.0)
+    P = o + d * t
+    N_out = Vec3(*(jnp.zeros_like(t),) * 3)
+    for k, prim in enumerate(prims):
+        normal = safe_normalize(P - prim.center) if prim.is_sphere else prim.normal
+        N_out = select(index == k, normal, N_out)
+    return Hit(hit, t, index, P, N_out)
 
 
-def crossings(
-    geom: Geometry, o: Float[Array, "N 3"], d: Float[Array, "N 3"], t_max: Float[Array, " N"]
-) -> list[tuple[Array, ...]]:
-    """Per object, the masks of its surface crossings strictly between 0 and t_max.
+def by_object(index: Int[Array, " N"], values: Float[Array, " O"]) -> Float[Array, " N"]:
+    """values[index] per ray, 0 where index is -1 (a miss).
 
-    A sphere gives two masks (entry and exit), a plane one. ``t_max`` may be inf.
+    A chain of ``where``s over the few objects: it fuses into the loop over the rays
+    (a gather or a one-hot matmul is a kernel of its own on the CPU), and its
+    derivative is a sum per object, not a scatter.
     """
-    out: list[tuple[Array, ...]] = []
-    tm = t_max[:, None]
-    if geom.n_spheres:
-        t0, t1, ok = sphere_roots(o, d, geom.center, geom.radius)
-        # a tangent ray (disc = 0) touches without crossing
-        ok = ok & (t1 > t0)
-        c0 = ok & (t0 > 0) & (t0 < tm)
-        c1 = ok & (t1 > 0) & (t1 < tm)
-        out += [(c0[:, j], c1[:, j]) for j in range(geom.n_spheres)]
-    if geom.n_planes:
-        t_p, ok = plane_root(o, d, geom.point, geom.normal)
-        c = ok & (t_p > 0) & (t_p < tm)
-        out += [(c[:, j],) for j in range(geom.n_planes)]
+    out = jnp.zeros(index.shape, values.dtype)
+    for k in range(values.shape[0]):
+        out = jnp.where(index == k, values[k], out)
     return out
 
 
-def offset_origin(P: Array, N: Array, towards: Array) -> Array:
+def crossings(prim: Primitive, o: Vec3, d: Vec3, t_max: Array) -> tuple[Array, ...]:
+    """The masks of one primitive's surface crossings strictly between 0 and t_max.
+
+    A sphere gives two masks (entry and exit), a plane one. ``t_max`` may be inf.
+    """
+    if prim.is_sphere:
+        t0, t1, ok = sphere_roots(o, d, prim.center, prim.radius)
+        # a tangent ray (disc = 0) touches without crossing
+        ok = ok & (t1 > t0)
+        return (ok & (t0 > 0) & (t0 < t_max), ok & (t1 > 0) & (t1 < t_max))
+    t, ok = plane_root(o, d, prim.point, prim.normal)
+    return (ok & (t > 0) & (t < t_max),)
+
+
+def offset_origin(P: Vec3, N: Vec3, towards: Vec3) -> Vec3:
     """P moved RAY_OFFSET along ±N, to the side of ``towards`` (a direction)."""
     side = jnp.sign(dot(N, towards))
-    return P + RAY_OFFSET * side * N
+    return P + N * (RAY_OFFSET * side)

@@ -20,31 +20,36 @@ from jaxtyping import Array, Float
 from . import sharding
 from .camera import primary_directions
 from .scene import Camera, Scene
-from .trace import TERMS, trace
+from .trace import TERMS, trace_rays
+from .vec import Vec3
 
 DEFAULT_TILE_SIZE = 4096
 """Pixels per tile. Large enough to keep the vector units busy, small enough that
 one tile's reverse-mode intermediates stay in the tens of MB."""
 
 
-def _tile_points(camera: Camera, spp: int, tile: Array, tile_size: int) -> Array:
-    """Image-plane points of the pixels of one tile, pixel-major: (tile_size * spp, 2)."""
+def _tile_points(camera: Camera, spp: int, tile: Array, tile_size: int) -> tuple[Array, Array]:
+    """Image-plane points (px, py) of the pixels of one tile, sample-major: each of
+    shape (spp * tile_size,), sample s of pixel p at s * tile_size + p."""
     k = int(round(spp**0.5))
     offsets = (np.arange(k) + 0.5) / k
     a, b = np.meshgrid(offsets, offsets, indexing="xy")
-    sub = jnp.asarray(np.stack([a.ravel(), b.ravel()], axis=-1), dtype=camera.eye.dtype)
+    dtype = camera.eye.dtype
     # padding pixels past the image's end wrap around; they are cropped afterwards
     pixel = (tile * tile_size + jnp.arange(tile_size)) % (camera.width * camera.height)
-    cr = jnp.stack([pixel % camera.width, pixel // camera.width], axis=-1)
-    points = cr.astype(camera.eye.dtype)[:, None, :] + sub[None, :, :]
-    return points.reshape(-1, 2)
+    column = (pixel % camera.width).astype(dtype)
+    row = (pixel // camera.width).astype(dtype)
+    px = column[None, :] + jnp.asarray(a.reshape(-1, 1), dtype)
+    py = row[None, :] + jnp.asarray(b.reshape(-1, 1), dtype)
+    return px.reshape(-1), py.reshape(-1)
 
 
 def _terms_flat(
     scene: Scene, camera: Camera, tile_size: int, progress: Callable[[int, int], None] | None,
-    mesh: Mesh | None = None,
+    mesh: Mesh | None = None, split: bool = True,
 ) -> dict[str, Array]:
-    """Per-pixel terms (H * W, C) for one camera, traced tile by tile (over ``mesh``)."""
+    """Per-pixel terms (H * W, C) for one camera, traced tile by tile (over ``mesh``);
+    with ``split=False`` only their sum, as ``{"image": ...}``."""
     n_pixels = camera.width * camera.height
     tile_size = min(tile_size, n_pixels)
     if mesh is not None:
@@ -54,11 +59,11 @@ def _terms_flat(
 
     @jax.checkpoint
     def one_tile(tile):
-        points = _tile_points(camera, spp, tile, tile_size)
-        d = primary_directions(camera, points)
-        o = jnp.broadcast_to(camera.eye, d.shape)
-        terms = trace(scene, o, d)
-        return {k: v.reshape(tile_size, spp, -1).mean(axis=1) for k, v in terms.items()}
+        d = primary_directions(camera, *_tile_points(camera, spp, tile, tile_size))
+        terms = trace_rays(scene, Vec3.of(camera.eye), d, split=split)
+        # each channel (spp * tile,) -> (tile,): the samples' mean over a leading axis
+        return {k: jnp.stack([c.reshape(spp, tile_size).mean(axis=0) for c in v], axis=-1)
+                for k, v in terms.items()}
 
     def body(tile):
         if progress is not None:
@@ -78,8 +83,7 @@ def _terms_flat(
 @functools.partial(jax.jit, static_argnames=("camera", "tile_size", "progress", "mesh"))
 def _render(scene: Scene, camera: int, tile_size: int, progress=None, mesh=None) -> Array:
     cam = scene.cameras[camera]
-    terms = _terms_flat(scene, cam, tile_size, progress, mesh)
-    image = sum(terms.values())
+    image = _terms_flat(scene, cam, tile_size, progress, mesh, split=False)["image"]
     return image.reshape(cam.height, cam.width, -1)
 
 

@@ -44,6 +44,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from .vec import Vec3, select
+
 # Below this a positive pow base is floored. 1e-30 is representable in float32 and
 # keeps n * x^(n-1) finite there for every n >= 0 (at n = 0 the factor n is 0).
 POW_FLOOR = 1e-30
@@ -54,8 +56,14 @@ POW_FLOOR = 1e-30
 POW_LOG_CAP = 40.0
 
 
-def dot(a: Array, b: Array) -> Array:
-    """Dot product over the last axis, keeping it (shape (..., 1))."""
+def dot(a: Vec3 | Array, b: Vec3 | Array) -> Array:
+    """Dot product: of two ``Vec3`` per element, or of arrays over their last axis,
+    keeping it (shape (..., 1)).
+
+    Every vector function below takes either layout; the renderer uses ``Vec3``.
+    """
+    if isinstance(a, Vec3):
+        return a.x * b.x + a.y * b.y + a.z * b.z
     return jnp.sum(a * b, axis=-1, keepdims=True)
 
 
@@ -131,6 +139,8 @@ def refract(V: Array, N: Array, eta_r: Array) -> tuple[Array, Array]:
     k = 1.0 - eta_r**2 * (1.0 - cos_i**2)
     exists = k >= 0
     T = (eta_r * cos_i - safe_sqrt(k)) * N - eta_r * V
+    if isinstance(V, Vec3):
+        return select(exists, T, -N), exists
     return jnp.where(exists, T, -N), exists[..., 0]
 
 

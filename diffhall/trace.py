@@ -18,9 +18,10 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import hall
-from .intersect import Geometry, crossings, nearest_hit, offset_origin
+from .intersect import Primitive, by_object, crossings, nearest_hit, offset_origin, primitives
 from .safe import dot, reflect, refract, safe_norm, safe_normalize
 from .scene import Scene
+from .vec import Vec3, select
 
 TERMS = (
     "ambient",
@@ -33,45 +34,104 @@ TERMS = (
 """The six terms of SPEC.md §1, in the lecture's order."""
 
 
+# --------------------------------------------------------------------- colours
+
+# Colours are tuples of C arrays, one per channel, each of the rays' shape (N,): XLA
+# then fuses each node's shading into loops over the rays that compute every channel
+# at once. A (C, N) array would make it recompute all of a ray's shading per channel.
+
+
+def channels(f, *args):
+    """``f`` applied channel by channel: colour arguments (plain tuples) are indexed
+    per channel, the others (arrays, ``Vec3``) passed whole. Returns a colour."""
+    C = next(len(a) for a in args if type(a) is tuple)
+    return tuple(f(*(a[c] if type(a) is tuple else a for a in args)) for c in range(C))
+
+
+def _where(cond: Array, a: tuple, b) -> tuple:
+    b = b if type(b) is tuple else (b,) * len(a)
+    return tuple(jnp.where(cond, x, y) for x, y in zip(a, b))
+
+
+def computed_once(tree, like: Array):
+    """``tree``'s float arrays unchanged, but computed once and stored.
+
+    XLA on the CPU fuses each output of a step into its own loop and copies every
+    cheap operation it depends on into each of them: a ray's whole shading would be
+    recomputed for every colour channel, term and record it feeds. It never copies
+    a division by a per-element array, so dividing by ones (1 + 0·``like``, ``like``
+    being finite and per ray, which XLA cannot fold away) makes each value one
+    stored array. Exact: x / 1 = x, with derivative 1 (``like`` gets none, which also
+    keeps an infinite x from making 0 · inf there).
+    """
+    unit = 1.0 + 0.0 * jax.lax.stop_gradient(like)
+    return jax.tree.map(
+        lambda x: x / unit if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+def _columns(x: Array) -> tuple:
+    """A (..., C) array of colours as a colour of C arrays."""
+    return tuple(x[..., c] for c in range(x.shape[-1]))
+
+
 # --------------------------------------------------------------------- material lookup
 
-_SCALARS = ("k_dr", "k_sr", "k_st", "n", "n_t", "eta", "checker_size", "is_checker",
-            "is_dielectric")
-_COLOURS = ("F_dr_a", "F_dr_b", "F_sr", "F_st", "T")
+
+@dataclasses.dataclass
+class ObjectMaterials:
+    """Each material field per object (spheres then planes): arrays (O,) or, for
+    colours, tuples of C arrays (O,); plus the static checker and Fresnel flags."""
+
+    k_dr: Array
+    k_sr: Array
+    k_st: Array
+    n: Array
+    n_t: Array
+    eta: Array
+    checker_size: Array
+    F_dr_a: tuple
+    F_dr_b: tuple
+    F_sr: tuple
+    F_st: tuple
+    T: tuple
+    checker: list[bool]
+    dielectric: list[bool]
 
 
-def object_table(scene: Scene) -> Array:
-    """Every object's material fields as one row (O, 9 + 5C), spheres then planes.
-
-    A hit looks its row up by a one-hot matmul: far cheaper to compile and run
-    than a chain of ``where``s over materials.
-    """
+def object_materials(scene: Scene) -> ObjectMaterials:
     m = scene.materials
-    dtype = m.k_dr.dtype
-    cols = [m.k_dr, m.k_sr, m.k_st, m.n, m.n_t, m.eta, m.checker_size,
-            jnp.asarray(m.checker, dtype=dtype), jnp.asarray(m.dielectric, dtype=dtype)]
-    table = jnp.concatenate(
-        [jnp.stack(cols, axis=-1), m.F_dr[:, 0], m.F_dr[:, 1], m.F_sr, m.F_st, m.T], axis=-1
+    which = list(scene.spheres.material + scene.planes.material)
+    # static indices: plain slices (a gather by an index array breaks inside shard_map)
+    per_object = lambda x: jnp.stack([x[i] for i in which])  # noqa: E731
+    return ObjectMaterials(
+        k_dr=per_object(m.k_dr), k_sr=per_object(m.k_sr), k_st=per_object(m.k_st),
+        n=per_object(m.n), n_t=per_object(m.n_t), eta=per_object(m.eta),
+        checker_size=per_object(m.checker_size),
+        F_dr_a=_columns(per_object(m.F_dr[:, 0])), F_dr_b=_columns(per_object(m.F_dr[:, 1])),
+        F_sr=_columns(per_object(m.F_sr)), F_st=_columns(per_object(m.F_st)),
+        T=_columns(per_object(m.T)),
+        checker=[m.checker[i] for i in which], dielectric=[m.dielectric[i] for i in which],
     )
-    obj_mat = np.asarray(scene.spheres.material + scene.planes.material, dtype=int)
-    onehot = np.zeros((len(obj_mat), len(m.names)))
-    onehot[np.arange(len(obj_mat)), obj_mat] = 1.0
-    return jnp.asarray(onehot, dtype=dtype) @ table
 
 
-def _split_row(rows: Array, C: int) -> dict[str, Array]:
-    out = {k: rows[:, i : i + 1] for i, k in enumerate(_SCALARS)}
-    base = len(_SCALARS)
-    for i, k in enumerate(_COLOURS):
-        out[k] = rows[:, base + i * C : base + (i + 1) * C]
-    return out
-
-
-def checker_parity(P: Array, size: Array) -> Array:
-    """(floor(Px/size) + floor(Py/size) + floor(Pz/size)) mod 2 == 1, per ray (N, 1)."""
+def checker_parity(P: Vec3, size: Array) -> Array:
+    """(floor(Px/size) + floor(Py/size) + floor(Pz/size)) mod 2 == 1, per ray."""
     # piecewise constant in P and size: no gradient, and none of the division's NaNs
-    cell = jnp.floor(jax.lax.stop_gradient(P / jnp.where(size > 0, size, 1.0)))
-    return jnp.mod(jnp.sum(cell, axis=-1, keepdims=True), 2.0) == 1.0
+    P = jax.lax.stop_gradient(P)
+    size = jax.lax.stop_gradient(jnp.where(size > 0, size, 1.0))
+    cells = jnp.floor(P.x / size) + jnp.floor(P.y / size) + jnp.floor(P.z / size)
+    return jnp.mod(cells, 2.0) == 1.0
+
+
+def _any_object(index: Array, flags: list[bool]) -> Array | None:
+    """Whether each ray hit an object whose static flag is set (None: no object has it)."""
+    if not any(flags):
+        return None
+    out = jnp.zeros(index.shape, bool)
+    for k, flag in enumerate(flags):
+        if flag:
+            out = out | (index == k)
+    return out
 
 
 # --------------------------------------------------------------------------- one hit
@@ -79,121 +139,116 @@ def checker_parity(P: Array, size: Array) -> Array:
 
 @dataclasses.dataclass
 class Surface:
-    """Everything the Hall terms need at the hits of one level (per ray)."""
+    """Everything the Hall terms need at the hits of one level (per ray).
 
-    hit: Array  # (N,) the ray hit a surface
-    t: Array  # (N,) distance travelled to the hit
-    P: Array  # (N, 3) hit point
-    N: Array  # (N, 3) unit normal facing the ray (N·V >= 0)
-    V: Array  # (N, 3) unit vector to the eye / the previous hit
-    k_dr: Array  # (N, 1)
+    Scalars are arrays (N,), colours tuples of C arrays (N,), vectors ``Vec3``.
+    """
+
+    hit: Array  # the ray hit a surface
+    t: Array  # distance travelled to the hit
+    P: Vec3  # hit point
+    N: Vec3  # unit normal facing the ray (N·V >= 0)
+    V: Vec3  # unit vector to the eye / the previous hit
+    k_dr: Array
     k_sr: Array
     k_st: Array
     n: Array
     n_t: Array
-    F_dr: Array  # (N, C), the checker resolved
-    F_sr: Array  # (N, C), times R in the dielectric mode
-    F_st: Array  # (N, C), times 1 - R in the dielectric mode
-    eta_near: Array  # (N, 1) index on V's side
-    eta_far: Array  # (N, 1) index on the other side
-    T_near: Array  # (N, C) transmittance on V's side
-    T_far: Array  # (N, C) transmittance on the other side
+    F_dr: tuple  # the checker resolved
+    F_sr: tuple  # times R in the dielectric mode
+    F_st: tuple  # times 1 - R in the dielectric mode
+    eta_near: Array  # index on V's side
+    eta_far: Array  # index on the other side
+    T_near: tuple  # transmittance on V's side
+    T_far: tuple  # transmittance on the other side
 
 
-def surface_at(scene: Scene, geom: Geometry, table: Array, o: Array, d: Array) -> Surface:
+def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: Vec3, d: Vec3
+               ) -> Surface:
     """Trace rays (o, d) to their nearest hits and gather the material there."""
-    C = scene.n_channels
-    h = nearest_hit(geom, o, d)
-    row = _split_row(h.onehot @ table, C)
+    h = nearest_hit(prims, o, d)
+    index, h.t, h.P, h.N_out = computed_once(
+        (h.index.astype(h.t.dtype), h.t, h.P, h.N_out), d.x)
+    h.index = index
+    at = lambda values: by_object(h.index, values)  # noqa: E731
+    at_colour = lambda values: tuple(at(v) for v in values)  # noqa: E731
     V = -d
     inside = dot(h.N_out, d) > 0  # the outward normal points along d
-    N = jnp.where(inside, -h.N_out, h.N_out)
-    hit = h.hit[:, None]
-    # misses have an all-zero row: keep their index positive so ratios stay finite
-    eta_mat = jnp.where(hit, row["eta"], 1.0)
+    N = select(inside, -h.N_out, h.N_out)
+    # misses read 0: keep their index positive so ratios stay finite
+    eta_mat = jnp.where(h.hit, at(mats.eta), 1.0)
     eta_med = scene.medium.eta
     eta_near = jnp.where(inside, eta_mat, eta_med)
     eta_far = jnp.where(inside, eta_med, eta_mat)
-    T_med = jnp.broadcast_to(scene.medium.T, row["T"].shape)
-    T_near = jnp.where(inside, row["T"], T_med)
-    T_far = jnp.where(inside, T_med, row["T"])
-    F_dr = jnp.where(
-        checker_parity(h.P, row["checker_size"]) & (row["is_checker"] > 0.5),
-        row["F_dr_b"], row["F_dr_a"],
-    )
-    R = hall.dielectric_reflectance(N, V, eta_near, eta_far)
-    dielectric = row["is_dielectric"] > 0.5
-    F_sr = jnp.where(dielectric, row["F_sr"] * R, row["F_sr"])
-    F_st = jnp.where(dielectric, row["F_st"] * (1.0 - R), row["F_st"])
-    return Surface(
-        hit=h.hit, t=h.t, P=h.P, N=N, V=V, k_dr=row["k_dr"], k_sr=row["k_sr"],
-        k_st=row["k_st"], n=row["n"], n_t=row["n_t"], F_dr=F_dr, F_sr=F_sr, F_st=F_st,
-        eta_near=eta_near, eta_far=eta_far, T_near=T_near, T_far=T_far,
-    )
+    T_mat, T_med = at_colour(mats.T), _columns(scene.medium.T)
+    T_near = _where(inside, T_mat, T_med)
+    T_far = _where(inside, T_med, T_mat)
+    F_dr = at_colour(mats.F_dr_a)
+    checker = _any_object(h.index, mats.checker)
+    if checker is not None:
+        checker = checker & checker_parity(h.P, at(mats.checker_size))
+        F_dr = _where(checker, at_colour(mats.F_dr_b), F_dr)
+    F_sr, F_st = at_colour(mats.F_sr), at_colour(mats.F_st)
+    dielectric = _any_object(h.index, mats.dielectric)
+    if dielectric is not None:
+        R = hall.dielectric_reflectance(N, V, eta_near, eta_far)
+        F_sr = _where(dielectric, tuple(F * R for F in F_sr), F_sr)
+        F_st = _where(dielectric, tuple(F * (1.0 - R) for F in F_st), F_st)
+    fields = computed_once(dict(
+        t=h.t, P=h.P, N=N, V=V, k_dr=at(mats.k_dr), k_sr=at(mats.k_sr),
+        k_st=at(mats.k_st), n=at(mats.n), n_t=at(mats.n_t), F_dr=F_dr, F_sr=F_sr,
+        F_st=F_st, eta_near=eta_near, eta_far=eta_far, T_near=T_near, T_far=T_far,
+    ), d.x)
+    return Surface(hit=h.index >= 0, **fields)
 
 
-def light_directions(scene: Scene, P: Float[Array, "N 3"]) -> tuple[Array, Array]:
-    """L_j and the distance to light j from every hit: (N, L, 3) and (N, L), inf if directional."""
-    pos = scene.lights.position
-    w = jax.lax.stop_gradient(pos[:, 3])  # structure (0 or 1), not a parameter
-    to_light = pos[None, :, :3] - w[None, :, None] * P[:, None, :]
+def light_direction(position: Float[Array, " 4"], P: Vec3) -> tuple[Vec3, Array]:
+    """L_j and the distance to light j from every hit (inf for a directional light)."""
+    w = jax.lax.stop_gradient(position[3])  # structure (0 or 1), not a parameter
+    to_light = Vec3(position[0], position[1], position[2]) - P * w
     L = safe_normalize(to_light)
     # only compared with crossing distances, never differentiated
-    dist = jax.lax.stop_gradient(jnp.where(w > 0.5, safe_norm(to_light)[..., 0], jnp.inf))
+    dist = jax.lax.stop_gradient(jnp.where(w > 0.5, safe_norm(to_light), jnp.inf))
     return L, dist
 
 
-def shadow_factor(
-    geom: Geometry, k_st_F_st: Float[Array, "O C"], P: Array, N: Array, L: Array,
-    dist: Array,
-) -> Array:
+def shadow_factor(prims: list[Primitive], k_st_F_st: tuple, P: Vec3, N: Vec3, L: Vec3,
+                  dist: Array) -> tuple:
     """S_j: the product of k_st F_st over every crossing strictly between P and the light.
 
-    ``P``, ``N`` (..., 3), ``L`` (..., 3) and ``dist`` (...) broadcast against each
-    other; all lights' shadow rays are tested in one batch. Returns (..., C).
+    ``k_st_F_st`` is a colour of per-object arrays (O,); returns a colour per ray.
     """
     o = offset_origin(P, N, L)
-    shape = jnp.broadcast_shapes(o.shape, L.shape)
-    o = jnp.broadcast_to(o, shape).reshape(-1, 3)
-    dist = jnp.broadcast_to(dist, shape[:-1]).reshape(-1)
-    S = jnp.ones((o.shape[0], k_st_F_st.shape[-1]), dtype=o.dtype)
-    # an unrolled product of a handful of factors fuses into one kernel, unlike prod()
-    for j, masks in enumerate(crossings(geom, o, jnp.broadcast_to(L, shape).reshape(-1, 3),
-                                        dist)):
-        for crossed in masks:
-            S = S * jnp.where(crossed[:, None], k_st_F_st[j], 1.0)
-    # C explicitly: with no lights the array is empty and -1 cannot be inferred
-    return S.reshape(*shape[:-1], k_st_F_st.shape[-1])
+    S = tuple(jnp.ones(dist.shape, kF.dtype) for kF in k_st_F_st)
+    for k, prim in enumerate(prims):
+        for crossed in crossings(prim, o, L, dist):
+            S = tuple(s * jnp.where(crossed, kF[k], 1.0) for s, kF in zip(S, k_st_F_st))
+    return S
 
 
-def local_terms(scene: Scene, geom: Geometry, table: Array, s: Surface) -> dict[str, Array]:
-    """The four local terms at each hit, summed over lights; 0 where the ray missed.
-
-    All lights are shaded at once on a light axis: (N, 1, ·) surface values against
-    (N, L, ·) light values, summed over L.
-    """
-    C = scene.n_channels
-    k_st_F_st = table[:, 2:3] * _split_row(table, C)["F_st"]
+def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: Surface
+                ) -> dict[str, tuple]:
+    """The four local terms at each hit, summed over lights; 0 where the ray missed."""
+    k_st_F_st = tuple(mats.k_st * F for F in mats.F_st)
     beta = s.eta_far / s.eta_near
-    L, dist = light_directions(scene, s.P)
-    e = lambda x: x[:, None, :]  # noqa: E731 (a per-ray value on the light axis)
-    N, V = e(s.N), e(s.V)
-    S = shadow_factor(geom, k_st_F_st, e(s.P), N, L, dist)
-    I_l = scene.lights.color[None]
-    out = {
-        "ambient": hall.ambient(s.k_dr, scene.ambient, s.F_dr),
-        "diffuse": hall.diffuse(e(s.k_dr), I_l, e(s.F_dr), S, N, L).sum(axis=1),
-        "specular_reflection": hall.specular_reflection(
-            e(s.k_sr), I_l, e(s.F_sr), S, N, L, V, e(s.n)).sum(axis=1),
-        "specular_transmission": hall.specular_transmission(
-            e(s.k_st), I_l, e(s.F_st), S, N, L, V, e(s.n_t), e(beta)).sum(axis=1),
-    }
-    hit = s.hit[:, None]
-    return {k: jnp.where(hit, jnp.broadcast_to(v, (s.P.shape[0], C)), 0.0)
-            for k, v in out.items()}
+    out = {"ambient": channels(hall.ambient, s.k_dr, _columns(scene.ambient), s.F_dr)}
+    lit = {k: [] for k in ("diffuse", "specular_reflection", "specular_transmission")}
+    for position, colour in zip(scene.lights.position, scene.lights.color):
+        L, dist = computed_once(light_direction(position, s.P), s.t)
+        S = computed_once(shadow_factor(prims, k_st_F_st, s.P, s.N, L, dist), s.t)
+        I_l = _columns(colour)
+        lit["diffuse"].append(channels(hall.diffuse, s.k_dr, I_l, s.F_dr, S, s.N, L))
+        lit["specular_reflection"].append(channels(
+            hall.specular_reflection, s.k_sr, I_l, s.F_sr, S, s.N, L, s.V, s.n))
+        lit["specular_transmission"].append(channels(
+            hall.specular_transmission, s.k_st, I_l, s.F_st, S, s.N, L, s.V, s.n_t, beta))
+    zero = tuple(jnp.zeros_like(s.t) for _ in s.F_dr)
+    for k, per_light in lit.items():
+        out[k] = tuple(sum(c) for c in zip(*per_light)) if per_light else zero
+    return {k: _where(s.hit, v, 0.0) for k, v in out.items()}
 
 
-def spawn(s: Surface) -> tuple[Array, Array, Array, Array, Array]:
+def spawn(s: Surface) -> tuple[Vec3, Vec3, Vec3, Vec3, Array]:
     """Each ray's children: reflected origin and direction, transmitted origin and
     direction, and whether the transmitted ray exists (False under TIR)."""
     R = reflect(s.V, s.N)
@@ -206,16 +261,16 @@ def spawn(s: Surface) -> tuple[Array, Array, Array, Array, Array]:
 # ------------------------------------------------------------------------ the tree
 
 
-def _child_records(s: Surface, beta: Array) -> tuple[dict[str, Array], dict[str, Array]]:
+def _child_records(s: Surface, beta: tuple) -> tuple[dict, dict]:
     """What a ray hands to its reflected and its transmitted child: the child's ray and
     the parent's side of its "from surfaces" term, ``beta`` being the parent's weight
     in the pixel (0 where the parent missed: it spawns nothing)."""
     o_r, d_r, o_t, d_t, exists = spawn(s)
-    beta = jnp.where(s.hit[:, None], beta, 0.0)
+    beta = _where(s.hit, beta, 0.0)
     reflected = dict(o=o_r, d=d_r, beta=beta, k=s.k_sr, F=s.F_sr, T=s.T_near,
                      exists=jnp.ones_like(s.k_sr))
     transmitted = dict(o=o_t, d=d_t, beta=beta, k=s.k_st, F=s.F_st, T=s.T_far,
-                       exists=exists[:, None].astype(s.k_st.dtype))
+                       exists=exists.astype(s.k_st.dtype))
     return reflected, transmitted
 
 
@@ -252,6 +307,16 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
 
     Returns the six ``TERMS`` plus ``"background"`` (the background colour where the
     ray itself hit nothing); they sum to the colour I along each ray. Shapes (N, C).
+    :func:`trace_rays` is the same on ``Vec3`` rays, with colours (C, N).
+    """
+    terms = trace_rays(scene, Vec3.of(o), Vec3.of(d))
+    return {k: jnp.stack(v, axis=-1) for k, v in terms.items()}
+
+
+def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, tuple]:
+    """:func:`trace` on rays given as ``Vec3`` of shape (N,); each term is a colour,
+    a tuple of C arrays (N,). With ``split=False`` only their sum, ``{"image": I}``
+    (cheaper: one accumulator per channel instead of seven).
 
     The model's recursion I = local + k_sr F_sr I_sr T_near^dist_r + k_st F_st I_st
     T_far^dist_t is linear in I_sr and I_st, so it is evaluated top-down: every ray of
@@ -260,53 +325,65 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
     subtree. One ``lax.scan`` step traces one node of the tree for all N rays, so the
     compiled program holds the tree's body once, whatever the depth.
     """
-    dtype = o.dtype
+    shape = jnp.broadcast_shapes(*(a.shape for a in (*o, *d)))
+    o, d = (Vec3(*(jnp.broadcast_to(a, shape) for a in v)) for v in (o, d))
+    dtype = o.x.dtype
     C = scene.n_channels
-    n = o.shape[0]
+    zero = jnp.zeros(shape, dtype)
+    background = tuple(jnp.broadcast_to(b, shape).astype(dtype) for b in scene.background)
     if not scene.spheres.material and not scene.planes.material:
         # nothing to hit: every ray sees the background
-        zeros = jnp.zeros((n, C), dtype)
-        return {**{k: zeros for k in TERMS},
-                "background": jnp.broadcast_to(scene.background, (n, C)).astype(dtype)}
-    geom = Geometry(scene.spheres.center, scene.spheres.radius,
-                    scene.planes.point, scene.planes.normal)
-    table = object_table(scene)
+        return ({**{k: (zero,) * C for k in TERMS}, "background": background} if split
+                else {"image": background})
+    prims = primitives(scene)
+    mats = object_materials(scene)
     schedule = _tree_schedule(scene.depth)
     n_nodes = len(schedule["node"])
-    one = jnp.ones((n, 1), dtype)
-    root = dict(o=o, d=d, beta=jnp.ones((n, C), dtype), k=one, F=jnp.ones((n, C), dtype),
-                T=jnp.ones((n, C), dtype), exists=one)
+    one = jnp.ones(shape, dtype)
+    root = dict(o=o, d=d, beta=(one,) * C, k=one, F=(one,) * C, T=(one,) * C, exists=one)
     # node q's record sits in slot q; a leaf's children go to the dummy slot n_nodes
-    records = jax.tree.map(
-        lambda x: jnp.zeros((n_nodes + 1, *x.shape), dtype).at[0].set(x), root)
+    records = jax.tree.map(lambda x: jnp.zeros((n_nodes + 1, *x.shape), dtype), root)
 
     def step(carry, xs):
-        records, terms = carry
-        r = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, xs["node"], keepdims=False),
-                         records)
-        s = surface_at(scene, geom, table, r["o"], r["d"])
-        hit, dist = s.hit[:, None], s.t[:, None]
+        # r, the record of this step's node, was read at the end of the step before:
+        # reading it here, ahead of this step's writes, makes XLA copy every buffer
+        records, r, terms = carry
+        s = surface_at(scene, prims, mats, r["o"], r["d"])
         # the weight in the pixel: the parent's "from surfaces" factor times its weight
-        beta = jnp.select(
-            [xs["kind"] == 1, xs["kind"] == 2],
-            [hall.specular_reflection_from_surfaces(
-                r["k"], r["F"], r["beta"], r["T"], dist, hit),
-             hall.specular_transmission_from_surfaces(
-                 r["k"], r["F"], r["beta"], r["T"], dist, hit, r["exists"] > 0.5)],
-            r["beta"])
-        own = local_terms(scene, geom, table, s)
-        own["background"] = jnp.where(hit, 0.0, scene.background)
-        own = beta * jnp.stack([own[k] for k in _OWN_TERMS])
-        terms = terms + jnp.einsum("kj,jnc->knc", xs["to_term"], own)
+        from_reflection = channels(hall.specular_reflection_from_surfaces,
+                                   r["k"], r["F"], r["beta"], r["T"], s.t, s.hit)
+        from_transmission = channels(hall.specular_transmission_from_surfaces,
+                                     r["k"], r["F"], r["beta"], r["T"], s.t, s.hit,
+                                     r["exists"] > 0.5)
+        beta = tuple(jnp.select([xs["kind"] == 1, xs["kind"] == 2], [a, b], root_beta)
+                     for a, b, root_beta in zip(from_reflection, from_transmission,
+                                                r["beta"]))
+        beta = computed_once(beta, s.t)
+        own = local_terms(scene, prims, mats, s)
+        own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in background)
+        own = [tuple(b * x for b, x in zip(beta, own[k])) for k in _OWN_TERMS]
+        own = computed_once(own, s.t)
+        if split:
+            # to_term[q] is a constant per node: a handful of scalar multiply-adds
+            terms = tuple(
+                tuple(acc + sum(xs["to_term"][i, j] * own[j][c] for j in range(len(own)))
+                      for c, acc in enumerate(term))
+                for i, term in enumerate(terms))
+        else:
+            terms = (tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(terms[0])),)
         reflected, transmitted = _child_records(s, beta)
         put = jax.lax.dynamic_update_index_in_dim  # in place, unlike a scatter
         records = jax.tree.map(
             lambda buf, a, b: put(put(buf, a, xs["slots"][0], 0), b, xs["slots"][1], 0),
             records, reflected, transmitted)
-        return (records, terms), None
+        r = jax.tree.map(
+            lambda x: jax.lax.dynamic_index_in_dim(x, xs["node"] + 1, keepdims=False), records)
+        return (records, r, terms), None
 
     xs = {k: jnp.asarray(v, dtype=dtype if k == "to_term" else None)
           for k, v in schedule.items()}
-    terms = jnp.zeros((len(TERMS) + 1, n, C), dtype)
-    (_, terms), _ = jax.lax.scan(step, (records, terms), xs)
+    terms = tuple((zero,) * C for _ in range(len(TERMS) + 1 if split else 1))
+    (_, _, terms), _ = jax.lax.scan(step, (records, root, terms), xs)
+    if not split:
+        return {"image": terms[0]}
     return dict(zip((*TERMS, "background"), terms))
