@@ -11,6 +11,7 @@ accumulated top-down, each ray carrying its weight in the pixel (see
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -64,9 +65,31 @@ def computed_once(tree, like: Array):
     stored array. Exact: x / 1 = x, with derivative 1 (``like`` gets none, which also
     keeps an infinite x from making 0 · inf there).
     """
-    unit = 1.0 + 0.0 * jax.lax.stop_gradient(like)
-    return jax.tree.map(
-        lambda x: x / unit if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+    floats = [jnp.issubdtype(x.dtype, jnp.floating) for x in jax.tree.leaves(tree)]
+    leaves, treedef = jax.tree.flatten(tree)
+    stored = _stored(tuple(x for x, f in zip(leaves, floats) if f),
+                     jax.lax.stop_gradient(like))
+    it = iter(stored)
+    return jax.tree.unflatten(treedef, [next(it) if f else x for x, f in zip(leaves, floats)])
+
+
+@jax.custom_jvp
+def _stored(xs: tuple, like: Array) -> tuple:
+    unit = 1.0 + 0.0 * like
+    return tuple(x / unit for x in xs)
+
+
+@_stored.defjvp
+def _stored_jvp(primals, tangents):
+    xs, like = primals
+    dxs, _ = tangents
+    # Tangents batched by jacfwd are (P, N) against a (N,) unit, and XLA turns a division
+    # by a broadcast into a multiplication (which it does copy into consumers). A
+    # conditional with two identity branches stores them instead: XLA cannot look
+    # through it, and it is linear, so reverse mode transposes it.
+    pred = 1.0 + 0.0 * like.reshape(-1)[0] > 0  # always True (like is finite)
+    return _stored(xs, like), jax.lax.cond(
+        pred, lambda t: t, lambda t: jax.tree.map(jnp.zeros_like, t), dxs)
 
 
 def _columns(x: Array) -> tuple:
@@ -344,10 +367,11 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     # node q's record sits in slot q; a leaf's children go to the dummy slot n_nodes
     records = jax.tree.map(lambda x: jnp.zeros((n_nodes + 1, *x.shape), dtype), root)
 
-    def step(carry, xs):
-        # r, the record of this step's node, was read at the end of the step before:
-        # reading it here, ahead of this step's writes, makes XLA copy every buffer
-        records, r, terms = carry
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def node(r, kind):
+        """One node of the tree for every ray: its own colour terms (weighted) and its
+        children's records. Rematerialised in reverse mode: the scan then keeps only
+        each node's record, not the hundreds of values its shading makes."""
         s = surface_at(scene, prims, mats, r["o"], r["d"])
         # the weight in the pixel: the parent's "from surfaces" factor times its weight
         from_reflection = channels(hall.specular_reflection_from_surfaces,
@@ -355,7 +379,7 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
         from_transmission = channels(hall.specular_transmission_from_surfaces,
                                      r["k"], r["F"], r["beta"], r["T"], s.t, s.hit,
                                      r["exists"] > 0.5)
-        beta = tuple(jnp.select([xs["kind"] == 1, xs["kind"] == 2], [a, b], root_beta)
+        beta = tuple(jnp.select([kind == 1, kind == 2], [a, b], root_beta)
                      for a, b, root_beta in zip(from_reflection, from_transmission,
                                                 r["beta"]))
         beta = computed_once(beta, s.t)
@@ -363,6 +387,13 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
         own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in background)
         own = [tuple(b * x for b, x in zip(beta, own[k])) for k in _OWN_TERMS]
         own = computed_once(own, s.t)
+        return own, _child_records(s, beta)
+
+    def step(carry, xs):
+        # r, the record of this step's node, was read at the end of the step before:
+        # reading it here, ahead of this step's writes, makes XLA copy every buffer
+        records, r, terms = carry
+        own, (reflected, transmitted) = node(r, xs["kind"])
         if split:
             # to_term[q] is a constant per node: a handful of scalar multiply-adds
             terms = tuple(
@@ -371,7 +402,6 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
                 for i, term in enumerate(terms))
         else:
             terms = (tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(terms[0])),)
-        reflected, transmitted = _child_records(s, beta)
         put = jax.lax.dynamic_update_index_in_dim  # in place, unlike a scatter
         records = jax.tree.map(
             lambda buf, a, b: put(put(buf, a, xs["slots"][0], 0), b, xs["slots"][1], 0),
