@@ -302,27 +302,41 @@ _OWN_TERMS = ("ambient", "diffuse", "specular_reflection", "specular_transmissio
 
 
 def _tree_schedule(depth: int) -> dict[str, np.ndarray]:
-    """Per node q of the full tree (breadth-first; children 2q+1 reflected, 2q+2
-    transmitted): its kind, where its children's records go (a dummy slot for a
-    leaf's), and ``to_term[q]``, the (TERMS + background, own terms) matrix that adds
-    its own colour to the first-hit terms: the root's terms are themselves, every other
-    node's whole colour goes to the "from surfaces" term of its subtree."""
-    n_nodes = 2 ** (depth + 1) - 1
-    kind = np.zeros(n_nodes, dtype=int)  # 0 root, 1 reflected, 2 transmitted child
-    side = np.zeros(n_nodes, dtype=int)  # the subtree's first-hit term (4 or 5)
+    """The nodes of the full tree in depth-first pre-order (reflected child first), and
+    per node: its kind; ``slots``, where the stack of rays still to trace takes its
+    reflected and transmitted children's records (a dummy slot for a leaf's); ``next``,
+    the slot of the next node's record; and ``to_term``, the (TERMS + background, own
+    terms) matrix that adds its own colour to the first-hit terms: the root's terms
+    are themselves, every other node's whole colour goes to the "from surfaces" term
+    of the root's child its subtree hangs from.
+
+    The stack has depth + 2 slots: its top is the next node, a node above the leaves
+    replaces itself by its transmitted child and pushes its reflected one, a leaf pops.
+    """
+    kind, side, slots, nxt = [], [], [], []  # kind: 0 root, 1 reflected, 2 transmitted
+    dummy = depth + 1
+
+    def visit(level: int, k: int, s: int, top: int) -> None:
+        kind.append(k)
+        side.append(s)
+        if level < depth:
+            slots.append((top + 1, top))
+            nxt.append(top + 1)
+            visit(level + 1, 1, s if level else 4, top + 1)
+            visit(level + 1, 2, s if level else 5, top)
+        else:
+            slots.append((dummy, dummy))
+            nxt.append(max(top - 1, 0))
+
+    visit(0, 0, 0, 0)
+    n_nodes = len(kind)
     # rows: TERMS then "background"; the root's own colour is its first-hit split
     to_term = np.zeros((n_nodes, len(TERMS) + 1, len(_OWN_TERMS)))
     to_term[0, [0, 1, 2, 3, 6], :] = np.eye(len(_OWN_TERMS))
-    slots = np.full((n_nodes, 2), n_nodes)
     for q in range(1, n_nodes):
-        parent = (q - 1) // 2
-        kind[q] = 1 + (q - 1) % 2
-        side[q] = 3 + kind[q] if parent == 0 else side[parent]
         to_term[q, side[q], :] = 1.0
-    for q in range(n_nodes):
-        if 2 * q + 2 < n_nodes:
-            slots[q] = (2 * q + 1, 2 * q + 2)
-    return dict(node=np.arange(n_nodes), kind=kind, slots=slots, to_term=to_term)
+    return dict(kind=np.asarray(kind), slots=np.asarray(slots), next=np.asarray(nxt),
+                to_term=to_term)
 
 
 def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[str, Array]:
@@ -361,11 +375,9 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     prims = primitives(scene)
     mats = object_materials(scene)
     schedule = _tree_schedule(scene.depth)
-    n_nodes = len(schedule["node"])
     one = jnp.ones(shape, dtype)
     root = dict(o=o, d=d, beta=(one,) * C, k=one, F=(one,) * C, T=(one,) * C, exists=one)
-    # node q's record sits in slot q; a leaf's children go to the dummy slot n_nodes
-    records = jax.tree.map(lambda x: jnp.zeros((n_nodes + 1, *x.shape), dtype), root)
+    records = jax.tree.map(lambda x: jnp.zeros((scene.depth + 2, *x.shape), dtype), root)
 
     @functools.partial(jax.checkpoint, prevent_cse=False)
     def node(r, kind):
@@ -407,7 +419,7 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
             lambda buf, a, b: put(put(buf, a, xs["slots"][0], 0), b, xs["slots"][1], 0),
             records, reflected, transmitted)
         r = jax.tree.map(
-            lambda x: jax.lax.dynamic_index_in_dim(x, xs["node"] + 1, keepdims=False), records)
+            lambda x: jax.lax.dynamic_index_in_dim(x, xs["next"], keepdims=False), records)
         return (records, r, terms), None
 
     xs = {k: jnp.asarray(v, dtype=dtype if k == "to_term" else None)
