@@ -1,11 +1,15 @@
 """The Hall ray tree (SPEC.md §1), traced node by node in one ``lax.scan``.
 
-The tree is full and its shape static: node q (breadth-first, root 0) spawns its
-reflected child 2q + 1 and its transmitted child 2q + 2; each step of the scan
-traces one node for every ray of the batch. A ray that is not spawned (a miss
-above it, total internal reflection) is traced anyway and weighted 0. Colours are
-accumulated top-down, each ray carrying its weight in the pixel (see
-:func:`trace`), so no level's hits need to be kept for a bottom-up pass.
+The tree is full and its shape static; its nodes are traced depth-first, each step
+of the scan tracing one node for every ray of the batch, the rays still to trace
+kept on a small stack (see :func:`_tree_schedule`). A ray that is not spawned (a
+miss above it, total internal reflection) is traced anyway and weighted 0. Colours
+are accumulated top-down, each ray carrying its weight in the pixel (see
+:func:`trace_rays`), so no level's hits need to be kept for a bottom-up pass.
+
+Layout: every per-ray value is an array of shape (N,) — vectors are ``Vec3``,
+colours tuples of C arrays — so XLA fuses each step into a few loops over the rays
+(see :mod:`diffhall.vec` and :func:`computed_once`).
 """
 
 from __future__ import annotations
