@@ -1,8 +1,11 @@
 """The Hall illumination model: one function per term of SPEC.md §1.
 
-Arguments are named by the symbols of SPEC.md and broadcast over a leading ray
-axis; colours have a trailing spectrum axis C, scalars per ray have shape (N, 1).
-Light-dependent terms take one light; the tracer sums over lights.
+Arguments are named by the symbols of SPEC.md; the formulas are elementwise, so any
+broadcast-compatible layout works. Vectors are ``Vec3`` (one array per component)
+or arrays with a trailing axis of 3 (see :func:`diffhall.safe.dot`). The renderer
+calls each term once per colour channel with per-ray arrays of shape (N,); the
+tests also call them with scalars (N, 1) and colours (N, C). Light-dependent terms
+take one light; the tracer sums over lights.
 """
 
 from __future__ import annotations
