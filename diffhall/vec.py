@@ -26,6 +26,10 @@ class Vec3(NamedTuple):
     y: Array  # second component
     z: Array  # third component
 
+    # a NumPy array on the left of an operator defers to Vec3 instead of reading the
+    # tuple as an array of three rows
+    __array_ufunc__ = None
+
     def __add__(self, other: Vec3) -> Vec3:  # type: ignore[override]
         return Vec3(self.x + other.x, self.y + other.y, self.z + other.z)
 

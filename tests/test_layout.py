@@ -1,0 +1,110 @@
+"""The renderer's internal layout: ``Vec3`` arithmetic, ``computed_once`` (exact in
+value and in both derivative modes) and the depth-first schedule of the ray tree."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffhall.safe import dot, safe_normalize
+from diffhall.trace import TERMS, _tree_schedule, computed_once
+from diffhall.vec import Vec3, cross, select
+
+RNG = np.random.default_rng(7)
+
+
+def test_vec3_matches_array_arithmetic():
+    a, b = RNG.normal(size=(5, 3)).astype(np.float32), RNG.normal(size=(5, 3))
+    b = b.astype(np.float32)
+    k = RNG.normal(size=5).astype(np.float32)
+    va, vb = Vec3.of(a), Vec3.of(b)
+    np.testing.assert_allclose((va + vb).array(), a + b)
+    np.testing.assert_allclose((va - vb).array(), a - b)
+    np.testing.assert_allclose((-va).array(), -a)
+    np.testing.assert_allclose((va * k).array(), a * k[:, None], rtol=1e-6)
+    np.testing.assert_allclose((k * va).array(), a * k[:, None], rtol=1e-6)
+    np.testing.assert_allclose((va / 2.0).array(), a / 2.0)
+    np.testing.assert_allclose(dot(va, vb), np.sum(a * b, axis=-1), rtol=1e-5)
+    np.testing.assert_allclose(dot(jnp.asarray(a), jnp.asarray(b))[:, 0],
+                               np.sum(a * b, axis=-1), rtol=1e-5)
+    np.testing.assert_allclose(cross(va, vb).array(), np.cross(a, b), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(safe_normalize(va).array(),
+                               a / np.linalg.norm(a, axis=-1, keepdims=True), rtol=1e-5)
+    pick = np.array([True, False, True, False, True])
+    np.testing.assert_array_equal(select(pick, va, vb).array(), np.where(pick[:, None], a, b))
+    # broadcasting a per-object constant against per-ray components
+    c = Vec3.of(jnp.asarray([1.0, 2.0, 3.0]))
+    np.testing.assert_allclose((va - c).array(), a - np.array([1.0, 2.0, 3.0]), rtol=1e-6)
+
+
+def _f(x, y):
+    a, b = computed_once((jnp.sin(x) * y, jnp.where(x > 0, jnp.inf, x)), x)
+    return a + jnp.where(jnp.isfinite(b), b, 0.0)
+
+
+def test_computed_once_is_exact_in_value_and_derivatives():
+    x = jnp.asarray(RNG.normal(size=8), jnp.float32)
+    y = jnp.asarray(RNG.normal(size=8), jnp.float32)
+    plain = jnp.sin(x) * y + jnp.where(x > 0, 0.0, x)
+    np.testing.assert_array_equal(_f(x, y), plain)
+    stored = computed_once({"v": x * y, "mask": x > 0}, y)
+    np.testing.assert_array_equal(stored["v"], x * y)
+    np.testing.assert_array_equal(stored["mask"], x > 0)
+
+    def loss(f):
+        return lambda x, y: jnp.sum(f(x, y) ** 2)
+
+    reference = lambda x, y: jnp.sin(x) * y + jnp.where(x > 0, 0.0, x)  # noqa: E731
+    for argnum in (0, 1):
+        g = jax.grad(loss(_f), argnum)(x, y)
+        assert np.all(np.isfinite(g))  # the inf inside computed_once gives no NaN
+        np.testing.assert_allclose(g, jax.grad(loss(reference), argnum)(x, y), rtol=1e-6)
+    # forward mode batched over several directions, as jacfwd does
+    J = jax.jacfwd(_f, argnums=(0, 1))(x, y)
+    J_ref = jax.jacfwd(reference, argnums=(0, 1))(x, y)
+    for a, b in zip(J, J_ref):
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    # and reverse over forward (a Hessian-vector product) still transposes
+    hvp = jax.grad(lambda x: jnp.vdot(jax.jvp(lambda x: _f(x, y), (x,), (y,))[1], y))(x)
+    hvp_ref = jax.grad(lambda x: jnp.vdot(jax.jvp(lambda x: reference(x, y), (x,), (y,))[1],
+                                          y))(x)
+    np.testing.assert_allclose(hvp, hvp_ref, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("depth", [0, 1, 2, 3, 5])
+def test_schedule_traces_every_node_once_from_its_parents_record(depth):
+    """Play the schedule on a stack of labels: every node of the full tree is traced
+    once, after its parent, reading the record its parent wrote, in pre-order."""
+    sched = _tree_schedule(depth)
+    n_nodes = 2 ** (depth + 1) - 1
+    assert len(sched["kind"]) == n_nodes
+    stack = [None] * (depth + 2)
+    stack_top = ("root", 0)  # (path from the root, level)
+    seen = []
+    current = stack_top
+    for q in range(n_nodes):
+        path, level = current
+        seen.append(path)
+        expected_kind = 0 if q == 0 else (1 if path.endswith("r") else 2)
+        assert sched["kind"][q] == expected_kind
+        # the node's whole colour goes to the first-hit term of its root child
+        row = sched["to_term"][q]
+        if q == 0:
+            assert row[:4].sum() == 4 and row[6].sum() == 1
+        else:
+            term = TERMS.index("reflection_from_surfaces" if path[4] == "r"
+                               else "transmission_from_surfaces")
+            assert np.all(row[term] == 1) and row.sum() == row.shape[1]
+        slot_r, slot_t = sched["slots"][q]
+        if level < depth:
+            stack[slot_r] = (path + "r", level + 1)
+            stack[slot_t] = (path + "t", level + 1)
+        else:
+            assert slot_r == slot_t == depth + 1  # the dummy slot, never read
+        current = stack[sched["next"][q]]
+    assert len(set(seen)) == n_nodes
+    # pre-order: each node comes after its parent, the reflected subtree first
+    assert seen == sorted(seen, key=lambda p: p.replace("r", "0").replace("t", "1"))
