@@ -69,12 +69,12 @@ def computed_once(tree, like: Array):
     stored array. Exact: x / 1 = x, with derivative 1 (``like`` gets none, which also
     keeps an infinite x from making 0 · inf there).
     """
-    floats = [jnp.issubdtype(x.dtype, jnp.floating) for x in jax.tree.leaves(tree)]
     leaves, treedef = jax.tree.flatten(tree)
-    stored = _stored(tuple(x for x, f in zip(leaves, floats) if f),
-                     jax.lax.stop_gradient(like))
-    it = iter(stored)
-    return jax.tree.unflatten(treedef, [next(it) if f else x for x, f in zip(leaves, floats)])
+    floats = [jnp.issubdtype(x.dtype, jnp.floating) for x in leaves]
+    stored = iter(_stored(tuple(x for x, f in zip(leaves, floats) if f),
+                          jax.lax.stop_gradient(like)))
+    return jax.tree.unflatten(treedef, [next(stored) if f else x
+                                        for x, f in zip(leaves, floats)])
 
 
 @jax.custom_jvp
@@ -194,9 +194,9 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
                ) -> Surface:
     """Trace rays (o, d) to their nearest hits and gather the material there."""
     h = nearest_hit(prims, o, d)
-    index, h.t, h.P, h.N_out = computed_once(
+    h.index, h.t, h.P, h.N_out = computed_once(
         (h.index.astype(h.t.dtype), h.t, h.P, h.N_out), d.x)
-    h.index = index
+    h.hit = h.index >= 0  # from the stored index, not the intersection chain again
     at = lambda values: by_object(h.index, values)  # noqa: E731
     at_colour = lambda values: tuple(at(v) for v in values)  # noqa: E731
     V = -d
@@ -226,7 +226,7 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
         k_st=at(mats.k_st), n=at(mats.n), n_t=at(mats.n_t), F_dr=F_dr, F_sr=F_sr,
         F_st=F_st, eta_near=eta_near, eta_far=eta_far, T_near=T_near, T_far=T_far,
     ), d.x)
-    return Surface(hit=h.index >= 0, **fields)
+    return Surface(hit=h.hit, **fields)
 
 
 def light_direction(position: Float[Array, " 4"], P: Vec3) -> tuple[Vec3, Array]:
