@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 
 import diffhall as dh
+from diffhall.io import atomic_path
 
-from ._atomic import atomic_output
 from ._result import FitResult, format_value
 
 
@@ -82,7 +82,7 @@ def plot_fit(
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower() or "png"
     try:
-        with atomic_output(path) as tmp:
+        with atomic_path(path) as tmp:
             fig.savefig(tmp, format=fmt, dpi=110)
     finally:
         plt.close(fig)
