@@ -14,40 +14,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import small_scene
 
 import diffhall as dh
 
 TILE = 24
 
 
-def tile_scene() -> dh.Scene:
-    """A red sphere and a glass sphere on a checker floor, one point light, depth 1."""
-    return dh.make_scene(
-        cameras=dh.make_camera([0.0, 1.0, 6.0], [0.0, 0.0, 0.0], 40.0, 8, 8),
-        materials={
-            "red": dict(k_dr=0.7, k_sr=0.3, n=20.0, F_dr=[0.9, 0.2, 0.1]),
-            "glass": dict(k_dr=0.05, k_sr=0.1, k_st=0.85, n=50.0, n_t=20.0, eta=1.52,
-                          T=[0.9, 0.95, 0.9]),
-            "floor": dict(k_dr=0.8, F_dr={"checker": {"colors": [[0.9, 0.9, 0.9],
-                                                                [0.2, 0.2, 0.2]],
-                                                     "size": 0.7}}),
-        },
-        objects=[
-            dict(type="sphere", center=[-0.8, 0.0, 0.0], radius=0.8, material="red"),
-            dict(type="sphere", center=[0.9, 0.0, 0.5], radius=0.7, material="glass"),
-            dict(type="plane", point=[0.0, -1.05, 0.0], normal=[0.0, 1.0, 0.0],
-                 material="floor"),
-        ],
-        lights=[dict(position=[4.0, 5.0, 5.0, 1.0], color=[1.0, 1.0, 1.0])],
-        ambient=0.1,
-        background=[0.05, 0.05, 0.1],
-        depth=1,
-    )
-
-
 @pytest.fixture(scope="module")
 def scene() -> dh.Scene:
-    return tile_scene()
+    """conftest's red and glass spheres on a checker floor at 8 x 8, depth 1."""
+    return small_scene(8, 8, depth=1)
 
 
 @pytest.fixture(autouse=True)
