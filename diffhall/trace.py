@@ -239,24 +239,30 @@ def light_direction(position: Float[Array, " 4"], P: Vec3) -> tuple[Vec3, Array]
     return L, dist
 
 
-def shadow_factor(prims: list[Primitive], k_st_F_st: tuple, P: Vec3, N: Vec3, L: Vec3,
+def shadow_factor(prims: list[Primitive], k_st_F_st: list[tuple], P: Vec3, N: Vec3, L: Vec3,
                   dist: Array) -> tuple:
     """S_j: the product of k_st F_st over every crossing strictly between P and the light.
 
-    ``k_st_F_st`` is a colour of per-object arrays (O,); returns a colour per ray.
+    ``k_st_F_st`` holds, per object, a colour of per-ray arrays; returns a colour per ray.
     """
     o = offset_origin(P, N, L)
-    S = tuple(jnp.ones(dist.shape, kF.dtype) for kF in k_st_F_st)
-    for k, prim in enumerate(prims):
-        for crossed in crossings(prim, o, L, dist):
-            S = tuple(s * jnp.where(crossed, kF[k], 1.0) for s, kF in zip(S, k_st_F_st))
+    # crossings per object (0, 1 or 2), stored: reverse mode then reads them instead of
+    # re-running every crossing test in each of the product's transposes
+    counts = computed_once(tuple(sum(c.astype(dist.dtype) for c in crossings(prim, o, L, dist))
+                                 for prim in prims), L.x)
+    S = None
+    for n, kF in zip(counts, k_st_F_st):
+        factor = tuple(jnp.where(n > 1.5, x * x, jnp.where(n > 0.5, x, 1.0)) for x in kF)
+        S = factor if S is None else tuple(a * b for a, b in zip(S, factor))
     return S
 
 
 def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: Surface
                 ) -> dict[str, tuple]:
     """The four local terms at each hit, summed over lights; 0 where the ray missed."""
-    k_st_F_st = tuple(mats.k_st * F for F in mats.F_st)
+    # one broadcast per object and channel: reverse mode sums each over the rays once
+    k_st_F_st = [tuple(jnp.broadcast_to(mats.k_st[k] * F[k], s.t.shape) for F in mats.F_st)
+                 for k in range(mats.k_st.shape[0])]
     beta = s.eta_far / s.eta_near
     out = {"ambient": channels(hall.ambient, s.k_dr, _columns(scene.ambient), s.F_dr)}
     lit = {k: [] for k in ("diffuse", "specular_reflection", "specular_transmission")}
