@@ -2,6 +2,7 @@
 
 from .derivatives import derivative_image
 from .display import diverging, image_grid, show, show_derivative, tonemap
+from .gradient import loss_and_grad, squared_error
 from .images import load_image, save_image, srgb_decode, srgb_encode
 from .io import ETA_NAMES, dumps_scene, load_scene, loads_scene, save_scene
 from .render import DEFAULT_TILE_SIZE, render, render_terms
@@ -39,6 +40,7 @@ __all__ = [
     "image_grid",
     "load_image",
     "load_scene",
+    "loss_and_grad",
     "loads_scene",
     "make_camera",
     "make_scene",
@@ -49,6 +51,7 @@ __all__ = [
     "show",
     "show_derivative",
     "srgb_decode",
+    "squared_error",
     "srgb_encode",
     "tonemap",
 ]

@@ -15,7 +15,6 @@ colours tuples of C arrays — so XLA fuses each step into a few loops over the 
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -360,6 +359,51 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
     return {k: jnp.stack(v, axis=-1) for k, v in terms.items()}
 
 
+def _node(scene: Scene, r: dict, kind: Array) -> tuple[list[tuple], tuple[dict, dict]]:
+    """One node of the tree for every ray of record ``r``: its own colour terms
+    (``_OWN_TERMS``, weighted by its beta) and its children's records. ``kind``: 0
+    root, 1 reflected, 2 transmitted (a traced scalar)."""
+    prims = primitives(scene)
+    mats = object_materials(scene)
+    s = surface_at(scene, prims, mats, r["o"], r["d"])
+    # the weight in the pixel: the parent's "from surfaces" factor times its weight
+    from_reflection = channels(hall.specular_reflection_from_surfaces,
+                               r["k"], r["F"], r["beta"], r["T"], s.t, s.hit)
+    from_transmission = channels(hall.specular_transmission_from_surfaces,
+                                 r["k"], r["F"], r["beta"], r["T"], s.t, s.hit,
+                                 r["exists"] > 0.5)
+    beta = tuple(jnp.select([kind == 1, kind == 2], [a, b], root_beta)
+                 for a, b, root_beta in zip(from_reflection, from_transmission, r["beta"]))
+    beta = computed_once(beta, s.t)
+    own = local_terms(scene, prims, mats, s)
+    own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in scene.background)
+    own = [tuple(b * x for b, x in zip(beta, own[k])) for k in _OWN_TERMS]
+    own = computed_once(own, s.t)
+    return own, _child_records(s, beta)
+
+
+def _broadcast_rays(o: Vec3, d: Vec3) -> tuple[Vec3, Vec3]:
+    shape = jnp.broadcast_shapes(*(a.shape for a in (*o, *d)))
+    return tuple(Vec3(*(jnp.broadcast_to(a, shape) for a in v)) for v in (o, d))
+
+
+def _root(o: Vec3, d: Vec3, C: int) -> dict:
+    one = jnp.ones_like(o.x)
+    return dict(o=o, d=d, beta=(one,) * C, k=one, F=(one,) * C, T=(one,) * C, exists=one)
+
+
+def _put(records: dict, reflected: dict, transmitted: dict, slots: Array) -> dict:
+    """The stack with the children's records written at ``slots`` (in place)."""
+    put = jax.lax.dynamic_update_index_in_dim
+    return jax.tree.map(lambda buf, a, b: put(put(buf, a, slots[0], 0), b, slots[1], 0),
+                        records, reflected, transmitted)
+
+
+def _get(records: dict, slot: Array) -> dict:
+    return jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, slot, keepdims=False),
+                        records)
+
+
 def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, tuple]:
     """:func:`trace` on rays given as ``Vec3`` of shape (N,); each term is a colour,
     a tuple of C arrays (N,). With ``split=False`` only their sum, ``{"image": I}``
@@ -372,44 +416,21 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     subtree. One ``lax.scan`` step traces one node of the tree for all N rays, so the
     compiled program holds the tree's body once, whatever the depth.
     """
-    shape = jnp.broadcast_shapes(*(a.shape for a in (*o, *d)))
-    o, d = (Vec3(*(jnp.broadcast_to(a, shape) for a in v)) for v in (o, d))
-    dtype = o.x.dtype
-    C = scene.n_channels
+    o, d = _broadcast_rays(o, d)
+    shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
     zero = jnp.zeros(shape, dtype)
-    background = tuple(jnp.broadcast_to(b, shape).astype(dtype) for b in scene.background)
     if not scene.spheres.material and not scene.planes.material:
         # nothing to hit: every ray sees the background
+        background = tuple(jnp.broadcast_to(b, shape).astype(dtype) for b in scene.background)
         return ({**{k: (zero,) * C for k in TERMS}, "background": background} if split
                 else {"image": background})
-    prims = primitives(scene)
-    mats = object_materials(scene)
     schedule = _tree_schedule(scene.depth)
-    one = jnp.ones(shape, dtype)
-    root = dict(o=o, d=d, beta=(one,) * C, k=one, F=(one,) * C, T=(one,) * C, exists=one)
+    root = _root(o, d, C)
     records = jax.tree.map(lambda x: jnp.zeros((scene.depth + 2, *x.shape), dtype), root)
 
-    @functools.partial(jax.checkpoint, prevent_cse=False)
-    def node(r, kind):
-        """One node of the tree for every ray: its own colour terms (weighted) and its
-        children's records. Rematerialised in reverse mode: the scan then keeps only
-        each node's record, not the hundreds of values its shading makes."""
-        s = surface_at(scene, prims, mats, r["o"], r["d"])
-        # the weight in the pixel: the parent's "from surfaces" factor times its weight
-        from_reflection = channels(hall.specular_reflection_from_surfaces,
-                                   r["k"], r["F"], r["beta"], r["T"], s.t, s.hit)
-        from_transmission = channels(hall.specular_transmission_from_surfaces,
-                                     r["k"], r["F"], r["beta"], r["T"], s.t, s.hit,
-                                     r["exists"] > 0.5)
-        beta = tuple(jnp.select([kind == 1, kind == 2], [a, b], root_beta)
-                     for a, b, root_beta in zip(from_reflection, from_transmission,
-                                                r["beta"]))
-        beta = computed_once(beta, s.t)
-        own = local_terms(scene, prims, mats, s)
-        own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in background)
-        own = [tuple(b * x for b, x in zip(beta, own[k])) for k in _OWN_TERMS]
-        own = computed_once(own, s.t)
-        return own, _child_records(s, beta)
+    # Rematerialised in reverse mode: the scan then keeps only each node's record, not
+    # the hundreds of values its shading makes.
+    node = jax.checkpoint(lambda r, kind: _node(scene, r, kind), prevent_cse=False)
 
     def step(carry, xs):
         # r, the record of this step's node, was read at the end of the step before:
@@ -424,13 +445,8 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
                 for i, term in enumerate(terms))
         else:
             terms = (tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(terms[0])),)
-        put = jax.lax.dynamic_update_index_in_dim  # in place, unlike a scatter
-        records = jax.tree.map(
-            lambda buf, a, b: put(put(buf, a, xs["slots"][0], 0), b, xs["slots"][1], 0),
-            records, reflected, transmitted)
-        r = jax.tree.map(
-            lambda x: jax.lax.dynamic_index_in_dim(x, xs["next"], keepdims=False), records)
-        return (records, r, terms), None
+        records = _put(records, reflected, transmitted, xs["slots"])
+        return (records, _get(records, xs["next"]), terms), None
 
     xs = {k: jnp.asarray(v, dtype=dtype if k == "to_term" else None)
           for k, v in schedule.items()}
@@ -439,3 +455,75 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     if not split:
         return {"image": terms[0]}
     return dict(zip((*TERMS, "background"), terms))
+
+
+def trace_image_vjp(build, part, o: Vec3, d: Vec3):
+    """The image along rays (o, d) of the scene ``build(part)``, and its VJP, with
+    the reverse pass over the tree written out by hand.
+
+    Returns ``(image, vjp)``: ``image`` a colour (C arrays (N,)), as
+    ``trace_rays(build(part), o, d, split=False)["image"]``; ``vjp(ct)`` maps a
+    cotangent colour of the image to ``(ct_part, ct_o, ct_d)``.
+
+    The same derivative as ``jax.vjp`` of :func:`trace_rays`, computed differently:
+    the forward scan keeps each node's record (17 values per ray); the reverse scan
+    visits the nodes backwards, takes its node's children's cotangents from a stack
+    of cotangent records that mirrors the forward one and writes the node's own
+    cotangent where its record was read from. Each node's VJP (``jax.vjp``) recomputes
+    its shading. Transposing the forward scan instead reads every stack slot into a
+    full zero buffer and adds it, and copies the stack per node.
+    """
+    scene = build(part)
+    o, d = _broadcast_rays(o, d)
+    shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
+    if not scene.spheres.material and not scene.planes.material:
+        image, pullback = jax.vjp(
+            lambda p, o, d: trace_rays(build(p), o, d, split=False)["image"], part, o, d)
+        return image, pullback
+    schedule = _tree_schedule(scene.depth)
+    root = _root(o, d, C)
+    records = jax.tree.map(lambda x: jnp.zeros((scene.depth + 2, *x.shape), dtype), root)
+    xs = {k: jnp.asarray(v) for k, v in schedule.items() if k != "to_term"}
+
+    def step(carry, xs):
+        records, r, image = carry
+        own, (reflected, transmitted) = _node(scene, r, xs["kind"])
+        image = tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(image))
+        records = _put(records, reflected, transmitted, xs["slots"])
+        return (records, _get(records, xs["next"]), image), r
+
+    zero = jnp.zeros(shape, dtype)
+    (_, _, image), used = jax.lax.scan(step, (records, root, (zero,) * C), xs)
+    # the slot each node's record was read from (the root's: slot 0, which its
+    # transmitted child overwrites)
+    source = np.concatenate([[0], schedule["next"][:-1]])
+
+    def vjp(ct_image: tuple):
+        ct_image = tuple(jnp.broadcast_to(c, shape).astype(dtype) for c in ct_image)
+        ct_own = [ct_image] * len(_OWN_TERMS)
+        ct_records = jax.tree.map(jnp.zeros_like, records)
+        ct_part = jax.tree.map(jnp.zeros_like, part)
+
+        def back(carry, xs):
+            # the children's cotangents were read at the end of the step before, after
+            # its write: read here, XLA would copy the stack per node
+            ct_records, ct_children, ct_part = carry
+            _, pullback = jax.vjp(lambda p, r: _node(build(p), r, xs["kind"]), part, xs["r"])
+            ct_p, ct_r = pullback((ct_own, ct_children))
+            ct_records = jax.tree.map(
+                lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, xs["source"], 0),
+                ct_records, ct_r)
+            ct_children = (_get(ct_records, xs["before"][0]), _get(ct_records, xs["before"][1]))
+            return (ct_records, ct_children, jax.tree.map(jnp.add, ct_part, ct_p)), None
+
+        # the last node is a leaf: its children's cotangents are 0
+        ct_leaf = jax.tree.map(jnp.zeros_like, root)
+        before = np.concatenate([schedule["slots"][:1], schedule["slots"][:-1]])
+        back_xs = dict(r=used, kind=xs["kind"], before=jnp.asarray(before),
+                       source=jnp.asarray(source))
+        (ct_records, _, ct_part), _ = jax.lax.scan(
+            back, (ct_records, (ct_leaf, ct_leaf), ct_part), back_xs, reverse=True)
+        ct_root = _get(ct_records, jnp.asarray(0))
+        return ct_part, ct_root["o"], ct_root["d"]
+
+    return image, vjp
