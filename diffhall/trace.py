@@ -238,17 +238,20 @@ def light_direction(position: Float[Array, " 4"], P: Vec3) -> tuple[Vec3, Array]
     return L, dist
 
 
-def shadow_factor(prims: list[Primitive], k_st_F_st: list[tuple], P: Vec3, N: Vec3, L: Vec3,
-                  dist: Array) -> tuple:
-    """S_j: the product of k_st F_st over every crossing strictly between P and the light.
+def crossing_counts(prims: list[Primitive], P: Vec3, N: Vec3, L: Vec3, dist: Array
+                    ) -> tuple:
+    """Per object, how often (0, 1 or 2) the shadow ray from P towards the light crosses
+    its surface strictly before the light, as floats per ray (no derivative)."""
+    o = jax.lax.stop_gradient(offset_origin(P, N, L))
+    L = jax.lax.stop_gradient(L)
+    return tuple(sum(c.astype(dist.dtype) for c in crossings(prim, o, L, dist))
+                 for prim in prims)
 
-    ``k_st_F_st`` holds, per object, a colour of per-ray arrays; returns a colour per ray.
-    """
-    o = offset_origin(P, N, L)
-    # crossings per object (0, 1 or 2), stored: reverse mode then reads them instead of
-    # re-running every crossing test in each of the product's transposes
-    counts = computed_once(tuple(sum(c.astype(dist.dtype) for c in crossings(prim, o, L, dist))
-                                 for prim in prims), L.x)
+
+def shadow_factor(counts: tuple, k_st_F_st: list[tuple]) -> tuple:
+    """S_j: the product of k_st F_st over every crossing strictly between P and the
+    light, from :func:`crossing_counts`. ``k_st_F_st`` holds, per object, a colour of
+    per-ray arrays; returns a colour per ray."""
     S = None
     for n, kF in zip(counts, k_st_F_st):
         factor = tuple(jnp.where(n > 1.5, x * x, jnp.where(n > 0.5, x, 1.0)) for x in kF)
@@ -256,18 +259,29 @@ def shadow_factor(prims: list[Primitive], k_st_F_st: list[tuple], P: Vec3, N: Ve
     return S
 
 
-def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: Surface
-                ) -> dict[str, tuple]:
-    """The four local terms at each hit, summed over lights; 0 where the ray missed."""
+def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: Surface,
+                counts: list[tuple] | None = None) -> tuple[dict[str, tuple], list[tuple]]:
+    """The four local terms at each hit, summed over lights; 0 where the ray missed.
+
+    Also returns each light's :func:`crossing_counts`; given as ``counts`` (from an
+    earlier pass over the same rays) they are not computed again."""
     # one broadcast per object and channel: reverse mode sums each over the rays once
     k_st_F_st = [tuple(jnp.broadcast_to(mats.k_st[k] * F[k], s.t.shape) for F in mats.F_st)
                  for k in range(mats.k_st.shape[0])]
     beta = s.eta_far / s.eta_near
     out = {"ambient": channels(hall.ambient, s.k_dr, _columns(scene.ambient), s.F_dr)}
     lit = {k: [] for k in ("diffuse", "specular_reflection", "specular_transmission")}
+    used = []
     for position, colour in zip(scene.lights.position, scene.lights.color):
         L, dist = computed_once(light_direction(position, s.P), s.t)
-        S = computed_once(shadow_factor(prims, k_st_F_st, s.P, s.N, L, dist), s.t)
+        if counts is None:
+            # stored: reverse mode then reads them instead of re-running every crossing
+            # test in each of the shadow product's transposes
+            crossed = computed_once(crossing_counts(prims, s.P, s.N, L, dist), s.t)
+        else:
+            crossed = counts[len(used)]
+        used.append(crossed)
+        S = computed_once(shadow_factor(crossed, k_st_F_st), s.t)
         I_l = _columns(colour)
         lit["diffuse"].append(channels(hall.diffuse, s.k_dr, I_l, s.F_dr, S, s.N, L))
         lit["specular_reflection"].append(channels(
@@ -277,7 +291,7 @@ def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: 
     zero = tuple(jnp.zeros_like(s.t) for _ in s.F_dr)
     for k, per_light in lit.items():
         out[k] = tuple(sum(c) for c in zip(*per_light)) if per_light else zero
-    return {k: _where(s.hit, v, 0.0) for k, v in out.items()}
+    return {k: _where(s.hit, v, 0.0) for k, v in out.items()}, used
 
 
 def spawn(s: Surface) -> tuple[Vec3, Vec3, Vec3, Vec3, Array]:
@@ -359,10 +373,12 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
     return {k: jnp.stack(v, axis=-1) for k, v in terms.items()}
 
 
-def _node(scene: Scene, r: dict, kind: Array) -> tuple[list[tuple], tuple[dict, dict]]:
+def _node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = None
+          ) -> tuple[list[tuple], tuple[dict, dict], list[tuple]]:
     """One node of the tree for every ray of record ``r``: its own colour terms
-    (``_OWN_TERMS``, weighted by its beta) and its children's records. ``kind``: 0
-    root, 1 reflected, 2 transmitted (a traced scalar)."""
+    (``_OWN_TERMS``, weighted by its beta), its children's records and its shadow
+    rays' crossing counts (``counts``, if given, are used instead of computed).
+    ``kind``: 0 root, 1 reflected, 2 transmitted (a traced scalar)."""
     prims = primitives(scene)
     mats = object_materials(scene)
     s = surface_at(scene, prims, mats, r["o"], r["d"])
@@ -375,11 +391,11 @@ def _node(scene: Scene, r: dict, kind: Array) -> tuple[list[tuple], tuple[dict, 
     beta = tuple(jnp.select([kind == 1, kind == 2], [a, b], root_beta)
                  for a, b, root_beta in zip(from_reflection, from_transmission, r["beta"]))
     beta = computed_once(beta, s.t)
-    own = local_terms(scene, prims, mats, s)
+    own, counts = local_terms(scene, prims, mats, s, counts)
     own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in scene.background)
     own = [tuple(b * x for b, x in zip(beta, own[k])) for k in _OWN_TERMS]
     own = computed_once(own, s.t)
-    return own, _child_records(s, beta)
+    return own, _child_records(s, beta), counts
 
 
 def _broadcast_rays(o: Vec3, d: Vec3) -> tuple[Vec3, Vec3]:
@@ -430,7 +446,7 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
 
     # Rematerialised in reverse mode: the scan then keeps only each node's record, not
     # the hundreds of values its shading makes.
-    node = jax.checkpoint(lambda r, kind: _node(scene, r, kind), prevent_cse=False)
+    node = jax.checkpoint(lambda r, kind: _node(scene, r, kind)[:2], prevent_cse=False)
 
     def step(carry, xs):
         # r, the record of this step's node, was read at the end of the step before:
@@ -487,13 +503,13 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
 
     def step(carry, xs):
         records, r, image = carry
-        own, (reflected, transmitted) = _node(scene, r, xs["kind"])
+        own, (reflected, transmitted), counts = _node(scene, r, xs["kind"])
         image = tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(image))
         records = _put(records, reflected, transmitted, xs["slots"])
-        return (records, _get(records, xs["next"]), image), r
+        return (records, _get(records, xs["next"]), image), (r, counts)
 
     zero = jnp.zeros(shape, dtype)
-    (_, _, image), used = jax.lax.scan(step, (records, root, (zero,) * C), xs)
+    (_, _, image), (used, counts) = jax.lax.scan(step, (records, root, (zero,) * C), xs)
     # the slot each node's record was read from (the root's: slot 0, which its
     # transmitted child overwrites)
     source = np.concatenate([[0], schedule["next"][:-1]])
@@ -508,7 +524,10 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
             # the children's cotangents were read at the end of the step before, after
             # its write: read here, XLA would copy the stack per node
             ct_records, ct_children, ct_part = carry
-            _, pullback = jax.vjp(lambda p, r: _node(build(p), r, xs["kind"]), part, xs["r"])
+            # the shadow rays' crossings are kept from the forward scan: they have no
+            # derivative, and with 2 lights they are two thirds of a node's ray tests
+            _, pullback = jax.vjp(
+                lambda p, r: _node(build(p), r, xs["kind"], xs["counts"])[:2], part, xs["r"])
             ct_p, ct_r = pullback((ct_own, ct_children))
             ct_records = jax.tree.map(
                 lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, xs["source"], 0),
@@ -519,7 +538,7 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
         # the last node is a leaf: its children's cotangents are 0
         ct_leaf = jax.tree.map(jnp.zeros_like, root)
         before = np.concatenate([schedule["slots"][:1], schedule["slots"][:-1]])
-        back_xs = dict(r=used, kind=xs["kind"], before=jnp.asarray(before),
+        back_xs = dict(r=used, counts=counts, kind=xs["kind"], before=jnp.asarray(before),
                        source=jnp.asarray(source))
         (ct_records, _, ct_part), _ = jax.lax.scan(
             back, (ct_records, (ct_leaf, ct_leaf), ct_part), back_xs, reverse=True)
