@@ -47,7 +47,7 @@ FIT_START = {"materials.diffuse.k_dr": 0.6, "materials.plastic.k_sr": 0.2,
              "materials.mirror.k_sr": 0.7}
 """The 3-parameter Levenberg–Marquardt fit: true values (those of bench.toml) and start."""
 
-CASES = ("forward", "gradient", "jacobian", "fit")
+CASES = ("forward", "gradient", "gradient_jax", "jacobian", "fit")
 
 
 def _status_kb(field: str) -> int:
@@ -95,6 +95,10 @@ def set_params(scene, theta):
         scene = scene.set(path, theta[i : i + size].reshape(scene.get(path).shape))
         i += size
     return scene
+
+
+def _materials(scene):
+    return scene.materials
 
 
 def flat_params(scene):
@@ -147,6 +151,12 @@ def run_case(case: str, size: int, repeats: int, scene_path: Path,
         if case == "forward":
             fn, args = jit(lambda s: dh.render(s)), (scene,)
         elif case == "gradient":
+            # the MSE and its gradient with respect to the materials, tile by tile
+            target = dh.render(scene.set("materials.diffuse.k_dr", 0.7))
+            fn = jit(lambda s: dh.loss_and_grad(s, target, wrt=_materials))
+            args = (scene,)
+        elif case == "gradient_jax":
+            # the same gradient, as jax.grad of the loss of dh.render
             target = dh.render(scene.set("materials.diffuse.k_dr", 0.7))
 
             def loss(materials):

@@ -1,8 +1,9 @@
 """diffhall's benchmarks, and Mitsuba 3 as a peer: ``python -m benchmarks``.
 
 Every case (forward render, reverse-mode MSE gradient with respect to the
-materials, forward-mode Jacobian for 12 scalar parameters, a 3-parameter
-Levenberg–Marquardt fit) runs on ``data/scenes/bench.toml`` in a fresh process
+materials — by ``dh.loss_and_grad`` ("gradient") and by ``jax.grad`` of the loss of
+``dh.render`` ("gradient_jax") — forward-mode Jacobian for 12 scalar parameters, a
+3-parameter Levenberg–Marquardt fit) runs on ``data/scenes/bench.toml`` in a fresh process
 (``benchmarks/cases.py``), so its peak memory is its own. Prints a table and
 writes everything to JSON (``--out``).
 
@@ -93,7 +94,7 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
         keep(r)
     if legacy_size:
         # the same cases compiled with XLA:CPU's legacy (non-MLIR) fusion emitters
-        for case in ("forward", "gradient"):
+        for case in ("forward", "gradient", "gradient_jax"):
             print(f"  running {case} at {legacy_size}x{legacy_size} (legacy emitters) ...",
                   file=sys.stderr, flush=True)
             r = _subprocess_json(["benchmarks.cases", case, str(legacy_size), "--repeats",
@@ -156,6 +157,9 @@ def summarise(report: dict) -> dict:
     for size in sorted({r["size"] for r in ok if r["case"] == "gradient"}):
         check(f"gradient / forward ({size}²)", get("gradient", size, "over_forward"),
               TARGETS["gradient_over_forward"])
+    for size in sorted({r["size"] for r in ok if r["case"] == "gradient_jax"}):
+        check(f"gradient by jax.grad / forward ({size}²)",
+              get("gradient_jax", size, "over_forward"), TARGETS["gradient_over_forward"])
     for size in sorted({r["size"] for r in ok if r["case"] == "jacobian"}):
         check(f"jacobian / forward ({size}²)", get("jacobian", size, "over_forward"),
               TARGETS["jacobian_over_forward"])
@@ -165,12 +169,15 @@ def summarise(report: dict) -> dict:
           get("forward", compile_size, "compile_s"), TARGETS["compile_forward_s"])
     check(f"compile gradient ({compile_size}²) [s]",
           get("gradient", compile_size, "compile_s"), TARGETS["compile_gradient_s"])
+    check(f"compile gradient by jax.grad ({compile_size}²) [s]",
+          get("gradient_jax", compile_size, "compile_s"), TARGETS["compile_gradient_s"])
     fit = next((r for r in ok if r["case"] == "fit"), None)
     check(f"LM fit, 3 parameters ({fit['size'] if fit else 128}²) after compile [s]",
           fit and fit["median_s"], TARGETS["fit_128_s"])
-    p512, p256 = get("gradient", 512, "peak_mb"), get("gradient", 256, "peak_mb")
-    check("gradient peak memory 512² / 256²", p512 / p256 if p512 and p256 else None,
-          TARGETS["gradient_peak_512_over_256"])
+    for case, name in (("gradient", "gradient"), ("gradient_jax", "gradient by jax.grad")):
+        p512, p256 = get(case, 512, "peak_mb"), get(case, 256, "peak_mb")
+        check(f"{name} peak memory 512² / 256²", p512 / p256 if p512 and p256 else None,
+              TARGETS["gradient_peak_512_over_256"])
     report["targets"] = checks
     return report
 

@@ -3,7 +3,7 @@
 ``jax.grad`` of a loss of :func:`diffhall.render` works and is exact, but it renders
 the image once for the loss and again, tile by tile, for the gradient, and
 transposes the tracer's scan as JAX does for any scan. When the loss is a mean over
-pixels of a per-pixel function — a mean squared error, a weighted or robust error —
+pixels of a per-pixel function — a mean squared error, a robust error —
 each tile's share of the loss and of the gradient can be computed together:
 :func:`loss_and_grad` renders each tile once, takes its loss and runs the tree
 backwards at once (:func:`diffhall.trace.trace_image_vjp`), and sums the tiles'
