@@ -80,10 +80,14 @@ def safe_norm(v: Array) -> Array:
 
 def safe_normalize(v: Array) -> Array:
     """v / |v| over the last axis; the zero vector maps to itself."""
+    return v * inverse_norm(v)
+
+
+def inverse_norm(v: Array) -> Array:
+    """1 / |v| over the last axis (keepdims), and 0 for the zero vector."""
     sq = dot(v, v)
     nonzero = sq > 0
-    inv = jnp.where(nonzero, 1.0 / jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
-    return v * inv
+    return jnp.where(nonzero, 1.0 / jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
 def safe_div(a: Array, b: Array) -> Array:
@@ -106,11 +110,18 @@ def _pow(x: Array, n: Array) -> Array:
 
 @_pow.defjvp
 def _pow_jvp(primals, tangents):
+    x, n = primals
+    dx, dn = tangents
+    value, d_dx, d_dn = pow_partials(x, n)
+    return value, d_dx * dx + d_dn * dn
+
+
+def pow_partials(x: Array, n: Array) -> tuple[Array, Array, Array]:
+    """``safe_pow(x, n)`` and its partial derivatives in x and n, by the conventions
+    above."""
     # Differentiating exp(n log x) by the chain rule forms (dx / x) * n before the factor
     # x^n: at x = POW_FLOOR and n > 3e8 that is inf (float32) times 0, NaN. Written as
     # n x^(n-1) = n exp((n - 1) log x) the factor is one exp and never overflows.
-    x, n = primals
-    dx, dn = tangents
     positive = x > 0
     base = jnp.where(positive, jnp.maximum(x, POW_FLOOR), 1.0)
     log_base = jnp.log(base)
@@ -120,7 +131,7 @@ def _pow_jvp(primals, tangents):
     d_dx = jnp.where((x > POW_FLOOR) & ~capped,
                      n * jnp.exp(jnp.minimum((n - 1.0) * log_base, POW_LOG_CAP)), 0.0)
     d_dn = jnp.where(capped, 0.0, value * log_base)
-    return value, d_dx * dx + d_dn * dn
+    return value, d_dx, d_dn
 
 
 def reflect(V: Array, N: Array) -> Array:

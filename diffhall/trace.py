@@ -23,7 +23,7 @@ from jaxtyping import Array, Float
 
 from . import hall
 from .intersect import Primitive, by_object, crossings, nearest_hit, offset_origin, primitives
-from .safe import dot, reflect, refract, safe_norm, safe_normalize
+from .safe import dot, inverse_norm, pow_partials, reflect, refract, safe_norm, safe_normalize
 from .scene import Scene
 from .vec import Vec3, select
 
@@ -259,6 +259,66 @@ def shadow_factor(counts: tuple, k_st_F_st: list[tuple]) -> tuple:
     return S
 
 
+@jax.custom_jvp
+def specular_factors(N: Vec3, L: Vec3, V: Vec3, n: Array, n_t: Array, beta: Array
+                     ) -> tuple[Array, Array]:
+    """The geometric factors of one light's two specular terms: ``hall``'s
+    specular_reflection and specular_transmission with unit k, I_l, F and S (the
+    terms are those colour factors times these), per ray.
+
+    Their JVP is written out: each ray's partial derivatives are computed once and
+    stored, and tangents (or, in reverse mode, cotangents) are combined with them by
+    a few multiply-adds. Differentiated by JAX instead, the powers, the halfway
+    vectors' normalisations and the masks were recomputed in every transpose, for
+    every channel and light: most of a node's reverse-mode cost.
+    """
+    return (hall.specular_reflection(1.0, 1.0, 1.0, 1.0, N, L, V, n),
+            hall.specular_transmission(1.0, 1.0, 1.0, 1.0, N, L, V, n_t, beta))
+
+
+@specular_factors.defjvp
+def _specular_factors_jvp(primals, tangents):
+    N, L, V, n, n_t, beta = primals
+    dN, dL, dV, dn, dn_t, dbeta = tangents
+    # reflection: g = [N·L > 0] max(0, N·H)^n, H = (L + V) / |L + V| (0 if L + V = 0);
+    # dH = (du - H (H·du)) / |u| with u = L + V, so d(N·H) = H·dN + (N - (N·H) H)·du / |u|
+    lit_r = dot(N, L) > 0
+    inv_u = inverse_norm(L + V)
+    H = (L + V) * inv_u
+    x = dot(N, H)
+    p_r, dp_dx, dp_dn = pow_partials(x, n)
+    dp_dx = jnp.where(lit_r, dp_dx, 0.0)
+    g_r = jnp.where(lit_r, p_r, 0.0)
+    a_n = jnp.where(lit_r, dp_dn, 0.0)
+    a_N = H * dp_dx
+    a_u = (N - H * x) * (dp_dx * inv_u)
+    # transmission: g = [lit] max(0, N·H')^n_t, H' = s w / |w|, s = sign(beta - 1),
+    # w = beta D - V = -beta L - V; d(N·H') = H'·dN + q·dw, q = (s N - (N·H') w/|w|) / |w|,
+    # dw = -beta dL - dV - L dbeta (the sign and the masks have derivative 0)
+    D = -L
+    refractable = (dot(D, V) >= jnp.minimum(beta, 1.0 / beta)) & (beta != 1.0)
+    lit_t = (dot(N, L) < 0) & refractable
+    w = D * beta - V
+    inv_w = inverse_norm(w)
+    s = jnp.sign(beta - 1.0)
+    w_hat = w * inv_w
+    H_t = w_hat * s
+    x_t = dot(N, H_t)
+    p_t, dq_dx, dq_dn = pow_partials(x_t, n_t)
+    dq_dx = jnp.where(lit_t, dq_dx, 0.0)
+    g_t = jnp.where(lit_t, p_t, 0.0)
+    b_n = jnp.where(lit_t, dq_dn, 0.0)
+    b_N = H_t * dq_dx
+    b_w = (N * s - w_hat * x_t) * (dq_dx * inv_w)
+    b_beta = -dot(b_w, L)
+    # stored once per ray: the tangents' combinations below read them
+    g_r, g_t, a_n, a_N, a_u, b_n, b_N, b_w, b_beta = computed_once(
+        (g_r, g_t, a_n, a_N, a_u, b_n, b_N, b_w, b_beta), n)
+    dg_r = dot(a_N, dN) + dot(a_u, dL + dV) + a_n * dn
+    dg_t = dot(b_N, dN) - dot(b_w, dL * beta + dV) + b_beta * dbeta + b_n * dn_t
+    return (g_r, g_t), (dg_r, dg_t)
+
+
 def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: Surface,
                 counts: list[tuple] | None = None) -> tuple[dict[str, tuple], list[tuple]]:
     """The four local terms at each hit, summed over lights; 0 where the ray missed.
@@ -284,10 +344,11 @@ def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: 
         S = computed_once(shadow_factor(crossed, k_st_F_st), s.t)
         I_l = _columns(colour)
         lit["diffuse"].append(channels(hall.diffuse, s.k_dr, I_l, s.F_dr, S, s.N, L))
+        g_r, g_t = specular_factors(s.N, L, s.V, s.n, s.n_t, beta)
         lit["specular_reflection"].append(channels(
-            hall.specular_reflection, s.k_sr, I_l, s.F_sr, S, s.N, L, s.V, s.n))
+            lambda k, I, F, S: k * I * F * S * g_r, s.k_sr, I_l, s.F_sr, S))
         lit["specular_transmission"].append(channels(
-            hall.specular_transmission, s.k_st, I_l, s.F_st, S, s.N, L, s.V, s.n_t, beta))
+            lambda k, I, F, S: k * I * F * S * g_t, s.k_st, I_l, s.F_st, S))
     zero = tuple(jnp.zeros_like(s.t) for _ in s.F_dr)
     for k, per_light in lit.items():
         out[k] = tuple(sum(c) for c in zip(*per_light)) if per_light else zero

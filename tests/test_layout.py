@@ -108,3 +108,61 @@ def test_schedule_traces_every_node_once_from_its_parents_record(depth):
     assert len(set(seen)) == n_nodes
     # pre-order: each node comes after its parent, the reflected subtree first
     assert seen == sorted(seen, key=lambda p: p.replace("r", "0").replace("t", "1"))
+
+
+def _specular_points(n_random: int = 400):
+    """Random points plus the degenerate ones: L + V = 0, beta = 1, N·H <= 0, grazing
+    N·L = 0, huge and zero exponents, beta below and above 1."""
+    rng = np.random.default_rng(11)
+    unit = lambda a: a / np.linalg.norm(a, axis=-1, keepdims=True)  # noqa: E731
+    N = unit(rng.normal(size=(n_random, 3)))
+    L = unit(rng.normal(size=(n_random, 3)))
+    V = unit(rng.normal(size=(n_random, 3)))
+    n = rng.uniform(0.0, 300.0, n_random)
+    n_t = rng.uniform(0.0, 300.0, n_random)
+    beta = rng.uniform(0.5, 2.0, n_random)
+    z = np.array([0.0, 0.0, 1.0])
+    extra = [  # N, L, V, n, n_t, beta
+        (z, [0.0, 0.6, 0.8], [0.0, -0.6, -0.8], 10.0, 10.0, 1.5),  # L + V = 0
+        (z, [0.0, 0.6, -0.8], [0.0, 0.3, 0.9539392], 10.0, 10.0, 1.0),  # beta = 1
+        (z, [1.0, 0.0, 0.0], [0.0, 0.6, 0.8], 10.0, 10.0, 1.3),  # grazing N·L = 0
+        (z, [0.6, 0.0, 0.8], [0.6, 0.0, 0.8], 0.0, 0.0, 0.7),  # n = 0, on the mirror
+        (z, [0.6, 0.0, 0.8], [-0.6, 0.0, 0.8], 1e9, 1e9, 1.2),  # huge exponents
+        (z, [0.0, 0.6, -0.8], [0.0, -0.6, 0.8], 40.0, 40.0, 0.8),  # D = V, beta < 1
+        (z, [0.0, 0.28, -0.96], [0.0, -0.2, 0.9797959], 40.0, 5.0, 1.5),  # through
+    ]
+    cols = [np.concatenate([a, np.asarray([e[i] for e in extra], float).reshape(
+        len(extra), *a.shape[1:])]) for i, a in enumerate((N, L, V, n, n_t, beta))]
+    return cols
+
+
+def _plain_specular_factors(N, L, V, n, n_t, beta):
+    from diffhall import hall
+
+    return (hall.specular_reflection(1.0, 1.0, 1.0, 1.0, N, L, V, n),
+            hall.specular_transmission(1.0, 1.0, 1.0, 1.0, N, L, V, n_t, beta))
+
+
+def test_specular_factors_hand_written_jvp_equals_jax():
+    """trace.specular_factors' JVP is derived by hand: in float64 it equals JAX's own
+    derivative of the hall functions, in value, forward and reverse mode, at random
+    and at degenerate points (every one finite)."""
+    from diffhall.trace import specular_factors
+
+    with jax.enable_x64(True), jax.debug_nans(True):
+        N, L, V, n, n_t, beta = (jnp.asarray(c) for c in _specular_points())
+        args = (Vec3.of(N), Vec3.of(L), Vec3.of(V), n, n_t, beta)
+        rng = np.random.default_rng(3)
+        tangents = tuple(jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape)), a)
+                         for a in args)
+        mine, d_mine = jax.jvp(specular_factors, args, tangents)
+        want, d_want = jax.jvp(_plain_specular_factors, args, tangents)
+        for a, b in zip((*mine, *d_mine), (*want, *d_want)):
+            assert bool(jnp.all(jnp.isfinite(a)))
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
+        assert float(jnp.max(jnp.abs(d_want[0]))) > 1 and float(jnp.max(jnp.abs(d_want[1]))) > 1
+        ct = (jnp.asarray(rng.normal(size=n.shape)), jnp.asarray(rng.normal(size=n.shape)))
+        grads = jax.vjp(specular_factors, *args)[1](ct)
+        want_grads = jax.vjp(_plain_specular_factors, *args)[1](ct)
+        for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
