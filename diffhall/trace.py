@@ -276,40 +276,34 @@ def specular_factors(N: Vec3, L: Vec3, V: Vec3, n: Array, n_t: Array, beta: Arra
             hall.specular_transmission(1.0, 1.0, 1.0, 1.0, N, L, V, n_t, beta))
 
 
+def _lobe(lit: Array, N: Vec3, H: Vec3, inv_u: Array, n: Array):
+    """[lit] max(0, N·H)^n for H = ±u / |u| (``inv_u`` = 1 / |u|), and its partial
+    derivatives in n, in N and in u: d(N·H) = H·dN + (N - (N·H) H)·du / |u| for
+    H = u / |u| (dH = (du - H (H·du)) / |u|; the sign flips the last one)."""
+    x = dot(N, H)
+    p, dp_dx, dp_dn = pow_partials(x, n)
+    dp_dx = jnp.where(lit, dp_dx, 0.0)
+    return (jnp.where(lit, p, 0.0), jnp.where(lit, dp_dn, 0.0), H * dp_dx,
+            (N - H * x) * (dp_dx * inv_u))
+
+
 @specular_factors.defjvp
 def _specular_factors_jvp(primals, tangents):
     N, L, V, n, n_t, beta = primals
     dN, dL, dV, dn, dn_t, dbeta = tangents
-    # reflection: g = [N·L > 0] max(0, N·H)^n, H = (L + V) / |L + V| (0 if L + V = 0);
-    # dH = (du - H (H·du)) / |u| with u = L + V, so d(N·H) = H·dN + (N - (N·H) H)·du / |u|
-    lit_r = dot(N, L) > 0
+    # reflection: H = u / |u|, u = L + V (0 if u = 0), lit where N·L > 0
     inv_u = inverse_norm(L + V)
-    H = (L + V) * inv_u
-    x = dot(N, H)
-    p_r, dp_dx, dp_dn = pow_partials(x, n)
-    dp_dx = jnp.where(lit_r, dp_dx, 0.0)
-    g_r = jnp.where(lit_r, p_r, 0.0)
-    a_n = jnp.where(lit_r, dp_dn, 0.0)
-    a_N = H * dp_dx
-    a_u = (N - H * x) * (dp_dx * inv_u)
-    # transmission: g = [lit] max(0, N·H')^n_t, H' = s w / |w|, s = sign(beta - 1),
-    # w = beta D - V = -beta L - V; d(N·H') = H'·dN + q·dw, q = (s N - (N·H') w/|w|) / |w|,
-    # dw = -beta dL - dV - L dbeta (the sign and the masks have derivative 0)
+    g_r, a_n, a_N, a_u = _lobe(dot(N, L) > 0, N, (L + V) * inv_u, inv_u, n)
+    # transmission: H' = s w / |w|, s = sign(beta - 1), w = beta D - V = -beta L - V,
+    # so dw = -beta dL - dV - L dbeta (the sign and the masks have derivative 0)
     D = -L
     refractable = (dot(D, V) >= jnp.minimum(beta, 1.0 / beta)) & (beta != 1.0)
     lit_t = (dot(N, L) < 0) & refractable
     w = D * beta - V
     inv_w = inverse_norm(w)
     s = jnp.sign(beta - 1.0)
-    w_hat = w * inv_w
-    H_t = w_hat * s
-    x_t = dot(N, H_t)
-    p_t, dq_dx, dq_dn = pow_partials(x_t, n_t)
-    dq_dx = jnp.where(lit_t, dq_dx, 0.0)
-    g_t = jnp.where(lit_t, p_t, 0.0)
-    b_n = jnp.where(lit_t, dq_dn, 0.0)
-    b_N = H_t * dq_dx
-    b_w = (N * s - w_hat * x_t) * (dq_dx * inv_w)
+    g_t, b_n, b_N, b_w = _lobe(lit_t, N, w * inv_w * s, inv_w, n_t)
+    b_w = b_w * s
     b_beta = -dot(b_w, L)
     # stored once per ray: the tangents' combinations below read them
     g_r, g_t, a_n, a_N, a_u, b_n, b_N, b_w, b_beta = computed_once(
