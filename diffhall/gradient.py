@@ -73,7 +73,13 @@ def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Calla
         def tile_loss(colours):
             # each channel (spp * tile,) -> (tile,): the mean over a pixel's samples
             pixels = jnp.stack([c.reshape(spp, tile_size).mean(axis=0) for c in colours], -1)
-            return jnp.sum(weight * pixel_loss(pixels, tile_target))
+            per_pixel = pixel_loss(pixels, tile_target)
+            if jnp.shape(per_pixel) != (tile_size,):
+                # a scalar would be summed with the pixels' weights: a wrong loss, silently
+                raise ValueError(
+                    f"pixel_loss must map (N, C) pixels and targets to (N,) per-pixel "
+                    f"losses; for N = {tile_size} it returned shape {jnp.shape(per_pixel)}")
+            return jnp.sum(weight * per_pixel)
 
         value, loss_pullback = jax.vjp(tile_loss, image)
         (ct_image,) = loss_pullback(jnp.ones_like(value))
@@ -106,6 +112,8 @@ def loss_and_grad(
     ``lambda s: s.materials``; the gradient has that part's structure, as
     ``jax.grad`` of the same loss would give it (equal to rounding). ``pixel_loss``
     and ``wrt`` are static: pass the same function objects to reuse a compilation.
+    Raises ``SceneError`` for a target of the wrong shape and ``ValueError`` for a
+    ``pixel_loss`` that does not return one loss per pixel.
     """
     cam = scene.camera_index(camera)
     c = scene.cameras[cam]

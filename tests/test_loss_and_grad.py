@@ -121,3 +121,11 @@ def test_target_of_the_wrong_shape_is_refused():
     scene = small_scene(8, 6, depth=0)
     with pytest.raises(dh.SceneError, match=r"target: expected shape \(6, 8, 3\)"):
         dh.loss_and_grad(scene, jnp.zeros((8, 6, 3)))
+
+
+def test_a_pixel_loss_that_is_not_per_pixel_is_refused():
+    scene = small_scene(8, 6, depth=0)
+    target = dh.render(scene)
+    whole_mean = lambda image, target: jnp.mean((image - target) ** 2)  # noqa: E731
+    with pytest.raises(ValueError, match=r"pixel_loss must map .* returned shape \(\)"):
+        dh.loss_and_grad(scene, target, pixel_loss=whole_mean)
