@@ -537,12 +537,13 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
     cotangent colour of the image to ``(ct_part, ct_o, ct_d)``.
 
     The same derivative as ``jax.vjp`` of :func:`trace_rays`, computed differently:
-    the forward scan keeps each node's record (17 values per ray); the reverse scan
-    visits the nodes backwards, takes its node's children's cotangents from a stack
-    of cotangent records that mirrors the forward one and writes the node's own
-    cotangent where its record was read from. Each node's VJP (``jax.vjp``) recomputes
-    its shading. Transposing the forward scan instead reads every stack slot into a
-    full zero buffer and adds it, and copies the stack per node.
+    the forward scan keeps each node's record (17 values per ray) and its shadow
+    rays' crossing counts; the reverse scan visits the nodes backwards, takes its
+    node's children's cotangents from a stack of cotangent records that mirrors the
+    forward one and writes the node's own cotangent where its record was read from.
+    Each node's VJP (``jax.vjp``) recomputes its shading, but not its shadow rays.
+    Transposing the forward scan instead reads every stack slot into a full zero
+    buffer and adds it, and copies the stack per node.
     """
     scene = build(part)
     o, d = _broadcast_rays(o, d)
