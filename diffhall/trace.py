@@ -326,14 +326,14 @@ def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: 
     out = {"ambient": channels(hall.ambient, s.k_dr, _columns(scene.ambient), s.F_dr)}
     lit = {k: [] for k in ("diffuse", "specular_reflection", "specular_transmission")}
     used = []
-    for position, colour in zip(scene.lights.position, scene.lights.color):
+    for j, (position, colour) in enumerate(zip(scene.lights.position, scene.lights.color)):
         L, dist = computed_once(light_direction(position, s.P), s.t)
         if counts is None:
             # stored: reverse mode then reads them instead of re-running every crossing
             # test in each of the shadow product's transposes
             crossed = computed_once(crossing_counts(prims, s.P, s.N, L, dist), s.t)
         else:
-            crossed = counts[len(used)]
+            crossed = counts[j]
         used.append(crossed)
         S = computed_once(shadow_factor(crossed, k_st_F_st), s.t)
         I_l = _columns(colour)
@@ -463,6 +463,15 @@ def _root(o: Vec3, d: Vec3, C: int) -> dict:
     return dict(o=o, d=d, beta=(one,) * C, k=one, F=(one,) * C, T=(one,) * C, exists=one)
 
 
+def _nothing_to_hit(scene: Scene) -> bool:
+    return not scene.spheres.material and not scene.planes.material
+
+
+def _empty_stack(root: dict, depth: int) -> dict:
+    """The stack of records of rays still to trace: depth + 2 slots of ``root``'s shapes."""
+    return jax.tree.map(lambda x: jnp.zeros((depth + 2, *x.shape), x.dtype), root)
+
+
 def _put(records: dict, reflected: dict, transmitted: dict, slots: Array) -> dict:
     """The stack with the children's records written at ``slots`` (in place)."""
     put = jax.lax.dynamic_update_index_in_dim
@@ -490,14 +499,14 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     o, d = _broadcast_rays(o, d)
     shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
     zero = jnp.zeros(shape, dtype)
-    if not scene.spheres.material and not scene.planes.material:
+    if _nothing_to_hit(scene):
         # nothing to hit: every ray sees the background
         background = tuple(jnp.broadcast_to(b, shape).astype(dtype) for b in scene.background)
         return ({**{k: (zero,) * C for k in TERMS}, "background": background} if split
                 else {"image": background})
     schedule = _tree_schedule(scene.depth)
     root = _root(o, d, C)
-    records = jax.tree.map(lambda x: jnp.zeros((scene.depth + 2, *x.shape), dtype), root)
+    records = _empty_stack(root, scene.depth)
 
     # Rematerialised in reverse mode: the scan then keeps only each node's record, not
     # the hundreds of values its shading makes.
@@ -548,13 +557,13 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
     scene = build(part)
     o, d = _broadcast_rays(o, d)
     shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
-    if not scene.spheres.material and not scene.planes.material:
+    if _nothing_to_hit(scene):
         image, pullback = jax.vjp(
             lambda p, o, d: trace_rays(build(p), o, d, split=False)["image"], part, o, d)
         return image, pullback
     schedule = _tree_schedule(scene.depth)
     root = _root(o, d, C)
-    records = jax.tree.map(lambda x: jnp.zeros((scene.depth + 2, *x.shape), dtype), root)
+    records = _empty_stack(root, scene.depth)
     xs = {k: jnp.asarray(v) for k, v in schedule.items() if k != "to_term"}
 
     def step(carry, xs):
