@@ -103,9 +103,7 @@ def safe_pow(x: Array, n: Array) -> Array:
 
 @jax.custom_jvp
 def _pow(x: Array, n: Array) -> Array:
-    positive = x > 0
-    base = jnp.where(positive, jnp.maximum(x, POW_FLOOR), 1.0)
-    return jnp.where(positive, jnp.exp(jnp.minimum(n * jnp.log(base), POW_LOG_CAP)), 0.0)
+    return pow_partials(x, n)[0]  # under jit the unused partials are dropped
 
 
 @_pow.defjvp
