@@ -171,6 +171,7 @@ class Surface:
     """
 
     hit: Array  # the ray hit a surface
+    index: Array  # which object was hit, as a float (-1 where the ray missed)
     t: Array  # distance travelled to the hit
     P: Vec3  # hit point
     N: Vec3  # unit normal facing the ray (N·V >= 0)
@@ -189,43 +190,91 @@ class Surface:
     T_far: tuple  # transmittance on the other side
 
 
-def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: Vec3, d: Vec3
-               ) -> Surface:
-    """Trace rays (o, d) to their nearest hits and gather the material there."""
+def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: Vec3, d: Vec3,
+               probes: dict | None = None) -> Surface:
+    """Trace rays (o, d) to their nearest hits and gather the material there.
+
+    ``probes`` (see :func:`material_probes`), if given, are added to the values looked
+    up: zeros whose cotangents are the per-ray cotangents of those values."""
     h = nearest_hit(prims, o, d)
     h.index, h.t, h.P, h.N_out = computed_once(
         (h.index.astype(h.t.dtype), h.t, h.P, h.N_out), d.x)
     h.hit = h.index >= 0  # from the stored index, not the intersection chain again
-    at = lambda values: by_object(h.index, values)  # noqa: E731
-    at_colour = lambda values: tuple(at(v) for v in values)  # noqa: E731
+
+    def at(values, field):
+        value = by_object(h.index, values)
+        return value if probes is None else value + probes[field]
+
+    def at_colour(values, field):
+        colour = tuple(by_object(h.index, v) for v in values)
+        return colour if probes is None else tuple(map(jnp.add, colour, probes[field]))
+
     V = -d
     inside = dot(h.N_out, d) > 0  # the outward normal points along d
     N = select(inside, -h.N_out, h.N_out)
     # misses read 0: keep their index positive so ratios stay finite
-    eta_mat = jnp.where(h.hit, at(mats.eta), 1.0)
+    eta_mat = jnp.where(h.hit, at(mats.eta, "eta"), 1.0)
     eta_med = scene.medium.eta
     eta_near = jnp.where(inside, eta_mat, eta_med)
     eta_far = jnp.where(inside, eta_med, eta_mat)
-    T_mat, T_med = at_colour(mats.T), _columns(scene.medium.T)
+    T_mat, T_med = at_colour(mats.T, "T"), _columns(scene.medium.T)
     T_near = _where(inside, T_mat, T_med)
     T_far = _where(inside, T_med, T_mat)
-    F_dr = at_colour(mats.F_dr_a)
+    F_dr = at_colour(mats.F_dr_a, "F_dr_a")
     checker = _any_object(h.index, mats.checker)
     if checker is not None:
-        checker = checker & checker_parity(h.P, at(mats.checker_size))
-        F_dr = _where(checker, at_colour(mats.F_dr_b), F_dr)
-    F_sr, F_st = at_colour(mats.F_sr), at_colour(mats.F_st)
+        checker = checker & checker_parity(h.P, by_object(h.index, mats.checker_size))
+        F_dr = _where(checker, at_colour(mats.F_dr_b, "F_dr_b"), F_dr)
+    F_sr, F_st = at_colour(mats.F_sr, "F_sr"), at_colour(mats.F_st, "F_st")
     dielectric = _any_object(h.index, mats.dielectric)
     if dielectric is not None:
         R = hall.dielectric_reflectance(N, V, eta_near, eta_far)
         F_sr = _where(dielectric, tuple(F * R for F in F_sr), F_sr)
         F_st = _where(dielectric, tuple(F * (1.0 - R) for F in F_st), F_st)
     fields = computed_once(dict(
-        t=h.t, P=h.P, N=N, V=V, k_dr=at(mats.k_dr), k_sr=at(mats.k_sr),
-        k_st=at(mats.k_st), n=at(mats.n), n_t=at(mats.n_t), F_dr=F_dr, F_sr=F_sr,
-        F_st=F_st, eta_near=eta_near, eta_far=eta_far, T_near=T_near, T_far=T_far,
+        t=h.t, P=h.P, N=N, V=V, k_dr=at(mats.k_dr, "k_dr"), k_sr=at(mats.k_sr, "k_sr"),
+        k_st=at(mats.k_st, "k_st"), n=at(mats.n, "n"), n_t=at(mats.n_t, "n_t"), F_dr=F_dr,
+        F_sr=F_sr, F_st=F_st, eta_near=eta_near, eta_far=eta_far, T_near=T_near,
+        T_far=T_far,
     ), d.x)
-    return Surface(hit=h.hit, **fields)
+    return Surface(hit=h.hit, index=h.index, **fields)
+
+
+PROBED = ("k_dr", "k_sr", "k_st", "n", "n_t", "eta", "F_dr_a", "F_dr_b", "F_sr", "F_st", "T")
+"""The material fields looked up per ray at the hits, which :func:`material_probes`
+probes (``checker_size`` only decides the checker's parity: it has no derivative)."""
+
+
+def material_table(mats: ObjectMaterials) -> dict:
+    """The per-object values a node reads from the materials: the ``PROBED`` fields
+    (arrays (O,), colours tuples of them) and ``k_st_F_st``, per object a colour of
+    scalars (the shadow factor's)."""
+    table = {f: getattr(mats, f) for f in PROBED}
+    table["k_st_F_st"] = tuple(tuple(mats.k_st[k] * F[k] for F in mats.F_st)
+                               for k in range(mats.k_st.shape[0]))
+    return table
+
+
+def material_probes(table: dict, like: Array) -> dict:
+    """Zeros per ray for each value of :func:`material_table` (its structure, each
+    leaf ``like``'s shape). Added where a node reads those values, their cotangents
+    are the per-ray cotangents of what the node read: reverse mode then sums them per
+    object once for all nodes (:func:`probe_sums`) instead of once per node."""
+    return jax.tree.map(lambda _: jnp.zeros_like(like), table)
+
+
+def probe_sums(ct_probes: dict, index: Array, n_objects: int) -> dict:
+    """The cotangent of :func:`material_table` from its probes' cotangents (leaves of
+    any shape, ``index`` that shape: the object each ray read, -1 for none)."""
+    looked = {f: v for f, v in ct_probes.items() if f != "k_st_F_st"}
+    leaves, treedef = jax.tree.flatten(looked)
+    one_hot = (index.reshape(-1, 1) == jnp.arange(n_objects)).astype(leaves[0].dtype)
+    # one product for all fields; (objects, rays) @ (rays, fields) ran 4x faster on
+    # XLA:CPU than (fields, rays) @ (rays, objects)
+    sums = (one_hot.T @ jnp.stack([x.reshape(-1) for x in leaves], axis=1)).T
+    out = jax.tree.unflatten(treedef, list(sums))
+    out["k_st_F_st"] = jax.tree.map(jnp.sum, ct_probes["k_st_F_st"])
+    return out
 
 
 def light_direction(position: Float[Array, " 4"], P: Vec3) -> tuple[Vec3, Array]:
@@ -314,14 +363,18 @@ def _specular_factors_jvp(primals, tangents):
 
 
 def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: Surface,
-                counts: list[tuple] | None = None) -> tuple[dict[str, tuple], list[tuple]]:
+                counts: list[tuple] | None = None, probes: dict | None = None
+                ) -> tuple[dict[str, tuple], list[tuple]]:
     """The four local terms at each hit, summed over lights; 0 where the ray missed.
 
     Also returns each light's :func:`crossing_counts`; given as ``counts`` (from an
-    earlier pass over the same rays) they are not computed again."""
+    earlier pass over the same rays) they are not computed again. ``probes``: as in
+    :func:`surface_at`, for the shadow factor's k_st F_st."""
     # one broadcast per object and channel: reverse mode sums each over the rays once
-    k_st_F_st = [tuple(jnp.broadcast_to(mats.k_st[k] * F[k], s.t.shape) for F in mats.F_st)
-                 for k in range(mats.k_st.shape[0])]
+    k_st_F_st = [tuple(jnp.broadcast_to(kF, s.t.shape) for kF in per_object)
+                 for per_object in material_table(mats)["k_st_F_st"]]
+    if probes is not None:
+        k_st_F_st = jax.tree.map(jnp.add, k_st_F_st, list(probes["k_st_F_st"]))
     beta = s.eta_far / s.eta_near
     out = {"ambient": channels(hall.ambient, s.k_dr, _columns(scene.ambient), s.F_dr)}
     lit = {k: [] for k in ("diffuse", "specular_reflection", "specular_transmission")}
@@ -428,15 +481,17 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
     return {k: jnp.stack(v, axis=-1) for k, v in terms.items()}
 
 
-def _node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = None
-          ) -> tuple[list[tuple], tuple[dict, dict], list[tuple]]:
+def _node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = None,
+          probes: dict | None = None
+          ) -> tuple[list[tuple], tuple[dict, dict], list[tuple], Array]:
     """One node of the tree for every ray of record ``r``: its own colour terms
-    (``_OWN_TERMS``, weighted by its beta), its children's records and its shadow
-    rays' crossing counts (``counts``, if given, are used instead of computed).
-    ``kind``: 0 root, 1 reflected, 2 transmitted (a traced scalar)."""
+    (``_OWN_TERMS``, weighted by its beta), its children's records, its shadow rays'
+    crossing counts (``counts``, if given, are used instead of computed) and the
+    index of the object each ray hit. ``kind``: 0 root, 1 reflected, 2 transmitted (a
+    traced scalar); ``probes``: see :func:`material_probes`."""
     prims = primitives(scene)
     mats = object_materials(scene)
-    s = surface_at(scene, prims, mats, r["o"], r["d"])
+    s = surface_at(scene, prims, mats, r["o"], r["d"], probes)
     # the weight in the pixel: the parent's "from surfaces" factor times its weight
     from_reflection = channels(hall.specular_reflection_from_surfaces,
                                r["k"], r["F"], r["beta"], r["T"], s.t, s.hit)
@@ -446,11 +501,11 @@ def _node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = None
     beta = tuple(jnp.select([kind == 1, kind == 2], [a, b], root_beta)
                  for a, b, root_beta in zip(from_reflection, from_transmission, r["beta"]))
     beta = computed_once(beta, s.t)
-    own, counts = local_terms(scene, prims, mats, s, counts)
+    own, counts = local_terms(scene, prims, mats, s, counts, probes)
     own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in scene.background)
     own = [tuple(b * x for b, x in zip(beta, own[k])) for k in _OWN_TERMS]
     own = computed_once(own, s.t)
-    return own, _child_records(s, beta), counts
+    return own, _child_records(s, beta), counts, s.index
 
 
 def _broadcast_rays(o: Vec3, d: Vec3) -> tuple[Vec3, Vec3]:
@@ -568,7 +623,7 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
 
     def step(carry, xs):
         records, r, image = carry
-        own, (reflected, transmitted), counts = _node(scene, r, xs["kind"])
+        own, (reflected, transmitted), counts, _ = _node(scene, r, xs["kind"])
         image = tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(image))
         records = _put(records, reflected, transmitted, xs["slots"])
         return (records, _get(records, xs["next"]), image), (r, counts)
@@ -578,6 +633,16 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
     # the slot each node's record was read from (the root's: slot 0, which its
     # transmitted child overwrites)
     source = np.concatenate([[0], schedule["next"][:-1]])
+
+    # the materials' cotangents are taken per ray through probes and summed per object
+    # once, after the reverse scan: summed in each node's VJP, they were a reduction
+    # over the rays per object, field and node (~120 per node)
+    table, table_pullback = jax.vjp(lambda p: material_table(object_materials(build(p))), part)
+    probes = material_probes(table, o.x)
+
+    def frozen(p):
+        scene = build(p)
+        return scene.replace(materials=jax.lax.stop_gradient(scene.materials))
 
     def vjp(ct_image: tuple):
         ct_image = tuple(jnp.broadcast_to(c, shape).astype(dtype) for c in ct_image)
@@ -591,23 +656,28 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
             ct_records, ct_children, ct_part = carry
             # the shadow rays' crossings are kept from the forward scan: they have no
             # derivative, and with 2 lights they are two thirds of a node's ray tests
-            _, pullback = jax.vjp(
-                lambda p, r: _node(build(p), r, xs["kind"], xs["counts"])[:2], part, xs["r"])
-            ct_p, ct_r = pullback((ct_own, ct_children))
+            def node(p, r, probes):
+                own, children, _, index = _node(frozen(p), r, xs["kind"], xs["counts"], probes)
+                return (own, children), index
+
+            _, pullback, index = jax.vjp(node, part, xs["r"], probes, has_aux=True)
+            ct_p, ct_r, ct_probes = pullback((ct_own, ct_children))
             ct_records = jax.tree.map(
                 lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, xs["source"], 0),
                 ct_records, ct_r)
             ct_children = (_get(ct_records, xs["before"][0]), _get(ct_records, xs["before"][1]))
-            return (ct_records, ct_children, jax.tree.map(jnp.add, ct_part, ct_p)), None
+            return (ct_records, ct_children, jax.tree.map(jnp.add, ct_part, ct_p)), (
+                ct_probes, index)
 
         # the last node is a leaf: its children's cotangents are 0
         ct_leaf = jax.tree.map(jnp.zeros_like, root)
         before = np.concatenate([schedule["slots"][:1], schedule["slots"][:-1]])
         back_xs = dict(r=used, counts=counts, kind=xs["kind"], before=jnp.asarray(before),
                        source=jnp.asarray(source))
-        (ct_records, _, ct_part), _ = jax.lax.scan(
+        (ct_records, _, ct_part), (ct_probes, index) = jax.lax.scan(
             back, (ct_records, (ct_leaf, ct_leaf), ct_part), back_xs, reverse=True)
+        (ct_materials,) = table_pullback(probe_sums(ct_probes, index, len(table["k_dr"])))
         ct_root = _get(ct_records, jnp.asarray(0))
-        return ct_part, ct_root["o"], ct_root["d"]
+        return jax.tree.map(jnp.add, ct_part, ct_materials), ct_root["o"], ct_root["d"]
 
     return image, vjp
