@@ -10,11 +10,15 @@ that flow on are guarded so that misses stay finite.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Bool, Float, Int
 
 from .safe import dot, safe_div, safe_normalize, safe_sqrt
+from .stored import computed_once
 from .vec import Vec3, select
 
 # Secondary and shadow rays start this far off the surface (SPEC.md §1).
@@ -80,24 +84,105 @@ class Hit:
 
 
 def nearest_hit(prims: list[Primitive], o: Vec3, d: Vec3) -> Hit:
-    """The nearest surface at t > 0 along each ray (spheres seen from inside included)."""
+    """The nearest surface at t > 0 along each ray (spheres seen from inside included).
+
+    Which object is nearest has no derivative; t's derivative is that of the hit
+    object's root alone (:func:`_hit_distance`), and the normal is formed once from
+    the hit object's parameters, not per object and then selected."""
+    stop = jax.lax.stop_gradient
     t_best = jnp.full(jnp.broadcast_shapes(*(a.shape for a in (*o, *d))), jnp.inf,
                       dtype=jnp.result_type(o.x, d.x))
     index = jnp.full(t_best.shape, -1)
     for k, prim in enumerate(prims):
-        t, ok = first_root(prim, o, d)
+        t, ok = first_root(_stopped(prim), stop(o), stop(d))
         # strict: on a tie the first object keeps the hit
         closer = ok & (t < t_best)
         t_best = jnp.where(closer, t, t_best)
         index = jnp.where(closer, k, index)
     hit = index >= 0
-    t = jnp.where(hit, t_best, 0.0)
+    # stored: the tangents below read them, and XLA would otherwise repeat the whole
+    # search in each tangent's loop (for every row of jacfwd's batched tangents)
+    index, t_best = computed_once((index.astype(t_best.dtype), jnp.where(hit, t_best, 0.0)),
+                                  jnp.zeros_like(t_best) + d.x)
+    index = index.astype(int)
+    at = hit_parameters(prims, index, t_best.dtype)
+    t = _hit_distance(tuple(p.is_sphere for p in prims), t_best, index, o, d, at)
     P = o + d * t
-    N_out = Vec3(*(jnp.zeros_like(t),) * 3)
-    for k, prim in enumerate(prims):
-        normal = safe_normalize(P - prim.center) if prim.is_sphere else prim.normal
-        N_out = select(index == k, normal, N_out)
+    centre, _, _, normal = at
+    N_out = normal
+    if any(p.is_sphere for p in prims):
+        on_sphere = _on_sphere(prims, index)
+        N_out = select(on_sphere, safe_normalize(P - centre), N_out)
     return Hit(hit, t, index, P, N_out)
+
+
+def _stopped(prim: Primitive) -> Primitive:
+    return Primitive(prim.is_sphere, **{
+        f: jax.lax.stop_gradient(getattr(prim, f))
+        for f in ("center", "radius", "point", "normal") if getattr(prim, f) is not None})
+
+
+def _on_sphere(prims: list[Primitive], index: Array) -> Array:
+    out = jnp.zeros(index.shape, bool)
+    for k, prim in enumerate(prims):
+        if prim.is_sphere:
+            out = out | (index == k)
+    return out
+
+
+def hit_parameters(prims: list[Primitive], index: Array, dtype
+                   ) -> tuple[Vec3, Array, Vec3, Vec3]:
+    """Per ray, the parameters of the object it hit: a sphere's centre and radius, a
+    plane's point and normal (zeros for the other kind and where the ray missed)."""
+    zero = jnp.zeros(index.shape, dtype)
+    zeros = Vec3(zero, zero, zero)
+    centre, radius, point, normal = zeros, zero, zeros, zeros
+    for k, prim in enumerate(prims):
+        on = index == k
+        if prim.is_sphere:
+            centre = select(on, prim.center, centre)
+            radius = jnp.where(on, prim.radius, radius)
+        else:
+            point = select(on, prim.point, point)
+            normal = select(on, prim.normal, normal)
+    return centre, radius, point, normal
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _hit_distance(kinds: tuple[bool, ...], t: Array, index: Array, o: Vec3, d: Vec3,
+                  at: tuple) -> Array:
+    """The distance ``t`` to each ray's nearest hit (0 where it missed), found by
+    testing every object, given as is; its JVP is that of the hit object's root,
+    from ``at`` = :func:`hit_parameters` (the other objects' roots have none)."""
+    return t
+
+
+def _hit_distance_jvp(kinds, primals, tangents):
+    t, index, o, d, at = primals
+    _, _, do, dd, dat = tangents
+
+    def root(o, d, at):
+        centre, radius, point, normal = at
+        t_sphere = t_plane = jnp.zeros_like(t)
+        if any(kinds):
+            t0, t1, _ = sphere_roots(o, d, centre, radius)
+            t_sphere = jnp.where(t0 > 0, t0, t1)
+        if not all(kinds):
+            t_plane, _ = plane_root(o, d, point, normal)
+        on_sphere = _on_sphere([Primitive(k) for k in kinds], index)
+        return jnp.where(index >= 0, jnp.where(on_sphere, t_sphere, t_plane), 0.0)
+
+    # root is elementwise over the rays, so its VJP of ones is each ray's partial
+    # derivatives: stored once, tangents (jacfwd's batched ones too) are combined with
+    # them by multiply-adds instead of re-deriving the roots per tangent
+    _, pullback = jax.vjp(root, o, d, at)
+    partials = computed_once(pullback(jnp.ones_like(t)), t)
+    terms = [g * x for g, x in zip(jax.tree.leaves(partials), jax.tree.leaves((do, dd, dat)))
+             if not isinstance(x, SymbolicZero)]
+    return t, sum(terms) if terms else jnp.zeros_like(t)
+
+
+_hit_distance.defjvp(_hit_distance_jvp, symbolic_zeros=True)
 
 
 def by_object(index: Int[Array, " N"], values: Float[Array, " O"]) -> Float[Array, " N"]:

@@ -166,3 +166,68 @@ def test_specular_factors_hand_written_jvp_equals_jax():
         want_grads = jax.vjp(_plain_specular_factors, *args)[1](ct)
         for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
+
+
+def _plain_nearest_hit(prims, o, d):
+    """intersect.nearest_hit as JAX would differentiate it unaided: every object's root
+    and normal differentiated, then selected."""
+    from diffhall.intersect import first_root
+
+    t_best = jnp.full(o.x.shape, jnp.inf)
+    index = jnp.full(t_best.shape, -1)
+    for k, prim in enumerate(prims):
+        t, ok = first_root(prim, o, d)
+        closer = ok & (t < t_best)
+        t_best, index = jnp.where(closer, t, t_best), jnp.where(closer, k, index)
+    t = jnp.where(index >= 0, t_best, 0.0)
+    P = o + d * t
+    N_out = Vec3(*(jnp.zeros_like(t),) * 3)
+    for k, prim in enumerate(prims):
+        normal = safe_normalize(P - prim.center) if prim.is_sphere else prim.normal
+        N_out = select(index == k, normal, N_out)
+    return index, t, P, N_out
+
+
+def test_nearest_hit_derivative_is_the_hit_objects_alone():
+    """nearest_hit differentiates only the hit object's root (a custom JVP from stored
+    per-ray partials) and forms the normal once: in float64 its values and both
+    derivative modes equal JAX's derivative of the plain where-chain over every object,
+    for rays that hit spheres from outside and inside, the plane, and nothing."""
+    from diffhall.intersect import Primitive, nearest_hit
+
+    def prims_of(g):
+        return [Primitive(True, center=Vec3.of(g["c0"]), radius=g["r0"]),
+                Primitive(True, center=Vec3.of(g["c1"]), radius=g["r1"]),
+                Primitive(False, point=Vec3.of(g["p"]), normal=safe_normalize(Vec3.of(g["n"])))]
+
+    def outputs(hit_fn):
+        def f(o, d, g):
+            h = hit_fn(prims_of(g), Vec3.of(o), safe_normalize(Vec3.of(d)))
+            index, t, P, N = h if type(h) is tuple else (h.index, h.t, h.P, h.N_out)
+            return index.astype(t.dtype), t, P.array(), N.array()
+        return f
+
+    with jax.enable_x64(True), jax.debug_nans(True):
+        rng = np.random.default_rng(11)
+        n_rays = 400
+        o = jnp.asarray(rng.uniform(-3, 3, size=(n_rays, 3)))
+        o = o.at[:40].set(jnp.asarray([0.2, 0.1, -0.1]))  # inside sphere 0
+        d = jnp.asarray(rng.normal(size=(n_rays, 3)))
+        g = {k: jnp.asarray(v) for k, v in dict(
+            c0=[0.0, 0.0, 0.0], r0=1.0, c1=[1.5, 1.0, 0.5], r1=0.7, p=[0.0, -1.2, 0.0],
+            n=[0.1, 1.0, 0.05]).items()}
+        args = (o, d, g)
+        tangents = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=jnp.shape(a))), args)
+        mine, d_mine = jax.jvp(outputs(nearest_hit), args, tangents)
+        want, d_want = jax.jvp(outputs(_plain_nearest_hit), args, tangents)
+        index = np.asarray(want[0])
+        assert {-1, 0, 1, 2} <= set(index.tolist())  # misses, both spheres and the plane
+        for a, b in zip((*mine, *d_mine), (*want, *d_want)):
+            assert bool(jnp.all(jnp.isfinite(a)))
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
+        assert float(jnp.max(jnp.abs(d_want[1]))) > 1
+        ct = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape)), want)
+        grads = jax.vjp(outputs(nearest_hit), *args)[1](ct)
+        want_grads = jax.vjp(outputs(_plain_nearest_hit), *args)[1](ct)
+        for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
