@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 
-def computed_once(tree, like: Array):
+def computed_once(tree, like: Array, tangents: bool = True):
     """``tree``'s float arrays unchanged, but computed once and stored.
 
     XLA on the CPU fuses each output of a step into its own loop and copies every
@@ -17,11 +17,15 @@ def computed_once(tree, like: Array):
     being finite and per ray, which XLA cannot fold away) makes each value one
     stored array. Exact: x / 1 = x, with derivative 1 (``like`` gets none, which also
     keeps an infinite x from making 0 · inf there).
+
+    With ``tangents=False`` only the values are stored; tangents pass through as they
+    are (for values whose tangents have one consumer each, where storing is a copy).
     """
     leaves, treedef = jax.tree.flatten(tree)
     floats = [jnp.issubdtype(x.dtype, jnp.floating) for x in leaves]
-    stored = iter(_stored(tuple(x for x, f in zip(leaves, floats) if f),
-                          jax.lax.stop_gradient(like)))
+    store = _stored if tangents else _stored_values
+    stored = iter(store(tuple(x for x, f in zip(leaves, floats) if f),
+                        jax.lax.stop_gradient(like)))
     return jax.tree.unflatten(treedef, [next(stored) if f else x
                                         for x, f in zip(leaves, floats)])
 
@@ -43,3 +47,13 @@ def _stored_jvp(primals, tangents):
     pred = 1.0 + 0.0 * like.reshape(-1)[0] > 0  # always True (like is finite)
     return _stored(xs, like), jax.lax.cond(
         pred, lambda t: t, lambda t: jax.tree.map(jnp.zeros_like, t), dxs)
+
+
+@jax.custom_jvp
+def _stored_values(xs: tuple, like: Array) -> tuple:
+    return _stored(xs, like)
+
+
+@_stored_values.defjvp
+def _stored_values_jvp(primals, tangents):
+    return _stored(*primals), tangents[0]

@@ -445,13 +445,17 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
 
 
 def _node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = None,
-          probes: dict | None = None
+          probes: dict | None = None, reverse: bool = False
           ) -> tuple[list[tuple], tuple[dict, dict], list[tuple], Array]:
     """One node of the tree for every ray of record ``r``: its own colour terms
     (``_OWN_TERMS``, weighted by its beta), its children's records, its shadow rays'
     crossing counts (``counts``, if given, are used instead of computed) and the
     index of the object each ray hit. ``kind``: 0 root, 1 reflected, 2 transmitted (a
-    traced scalar); ``probes``: see :func:`material_probes`."""
+    traced scalar); ``probes``: see :func:`material_probes`. ``reverse``: the node is
+    differentiated by :func:`trace_image_vjp`, which runs faster with its own terms'
+    cotangents stored; forward mode, where each of their tangents has one consumer,
+    runs faster without (on the bench scene: the Jacobian 8 % faster without, that
+    gradient 8 % slower)."""
     prims = primitives(scene)
     mats = object_materials(scene)
     s = surface_at(scene, prims, mats, r["o"], r["d"], probes)
@@ -467,7 +471,7 @@ def _node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = None,
     own, counts = local_terms(scene, prims, mats, s, counts, probes)
     own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in scene.background)
     own = [tuple(b * x for b, x in zip(beta, own[k])) for k in _OWN_TERMS]
-    own = computed_once(own, s.t)
+    own = computed_once(own, s.t, tangents=reverse)
     return own, _child_records(s, beta), counts, s.index
 
 
@@ -620,7 +624,8 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
             # the shadow rays' crossings are kept from the forward scan: they have no
             # derivative, and with 2 lights they are two thirds of a node's ray tests
             def node(p, r, probes):
-                own, children, _, index = _node(frozen(p), r, xs["kind"], xs["counts"], probes)
+                own, children, _, index = _node(frozen(p), r, xs["kind"], xs["counts"], probes,
+                                                reverse=True)
                 return (own, children), index
 
             _, pullback, index = jax.vjp(node, part, xs["r"], probes, has_aux=True)

@@ -3,6 +3,8 @@ value and in both derivative modes) and the depth-first schedule of the ray tree
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,17 +41,20 @@ def test_vec3_matches_array_arithmetic():
     np.testing.assert_allclose((va - c).array(), a - np.array([1.0, 2.0, 3.0]), rtol=1e-6)
 
 
-def _f(x, y):
-    a, b = computed_once((jnp.sin(x) * y, jnp.where(x > 0, jnp.inf, x)), x)
+def _f(x, y, tangents=True):
+    a, b = computed_once((jnp.sin(x) * y, jnp.where(x > 0, jnp.inf, x)), x, tangents)
     return a + jnp.where(jnp.isfinite(b), b, 0.0)
 
 
-def test_computed_once_is_exact_in_value_and_derivatives():
+@pytest.mark.parametrize("tangents", [True, False])
+def test_computed_once_is_exact_in_value_and_derivatives(tangents):
+    """Values stored with their tangents, or with tangents passed through."""
+    f = functools.partial(_f, tangents=tangents)
     x = jnp.asarray(RNG.normal(size=8), jnp.float32)
     y = jnp.asarray(RNG.normal(size=8), jnp.float32)
     plain = jnp.sin(x) * y + jnp.where(x > 0, 0.0, x)
-    np.testing.assert_array_equal(_f(x, y), plain)
-    stored = computed_once({"v": x * y, "mask": x > 0}, y)
+    np.testing.assert_array_equal(f(x, y), plain)
+    stored = computed_once({"v": x * y, "mask": x > 0}, y, tangents)
     np.testing.assert_array_equal(stored["v"], x * y)
     np.testing.assert_array_equal(stored["mask"], x > 0)
 
@@ -58,17 +63,17 @@ def test_computed_once_is_exact_in_value_and_derivatives():
 
     reference = lambda x, y: jnp.sin(x) * y + jnp.where(x > 0, 0.0, x)  # noqa: E731
     for argnum in (0, 1):
-        g = jax.grad(loss(_f), argnum)(x, y)
+        g = jax.grad(loss(f), argnum)(x, y)
         assert np.all(np.isfinite(g))  # the inf inside computed_once gives no NaN
         np.testing.assert_allclose(g, jax.grad(loss(reference), argnum)(x, y), rtol=1e-6)
     # forward mode batched over several directions, as jacfwd does
-    J = jax.jacfwd(_f, argnums=(0, 1))(x, y)
+    J = jax.jacfwd(f, argnums=(0, 1))(x, y)
     J_ref = jax.jacfwd(reference, argnums=(0, 1))(x, y)
     for a, b in zip(J, J_ref):
         assert np.all(np.isfinite(a))
         np.testing.assert_allclose(a, b, rtol=1e-6)
     # and reverse over forward (a Hessian-vector product) still transposes
-    hvp = jax.grad(lambda x: jnp.vdot(jax.jvp(lambda x: _f(x, y), (x,), (y,))[1], y))(x)
+    hvp = jax.grad(lambda x: jnp.vdot(jax.jvp(lambda x: f(x, y), (x,), (y,))[1], y))(x)
     hvp_ref = jax.grad(lambda x: jnp.vdot(jax.jvp(lambda x: reference(x, y), (x,), (y,))[1],
                                           y))(x)
     np.testing.assert_allclose(hvp, hvp_ref, rtol=1e-5, atol=1e-6)
