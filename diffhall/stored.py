@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array
 
 
@@ -36,17 +37,26 @@ def _stored(xs: tuple, like: Array) -> tuple:
     return tuple(x / unit for x in xs)
 
 
-@_stored.defjvp
 def _stored_jvp(primals, tangents):
     xs, like = primals
     dxs, _ = tangents
     # Tangents batched by jacfwd are (P, N) against a (N,) unit, and XLA turns a division
     # by a broadcast into a multiplication (which it does copy into consumers). A
     # conditional with two identity branches stores them instead: XLA cannot look
-    # through it, and it is linear, so reverse mode transposes it.
+    # through it, and it is linear, so reverse mode transposes it. Zero tangents (of
+    # values with no derivative: indices, counts, distances) stay out of it: through
+    # it, each would be a stored array of zeros, copied at every step.
+    live = [i for i, t in enumerate(dxs) if not isinstance(t, SymbolicZero)]
     pred = 1.0 + 0.0 * like.reshape(-1)[0] > 0  # always True (like is finite)
-    return _stored(xs, like), jax.lax.cond(
-        pred, lambda t: t, lambda t: jax.tree.map(jnp.zeros_like, t), dxs)
+    stored = jax.lax.cond(pred, lambda t: t, lambda t: jax.tree.map(jnp.zeros_like, t),
+                          tuple(dxs[i] for i in live))
+    out = [jnp.zeros_like(x) for x in xs]
+    for i, t in zip(live, stored):
+        out[i] = t
+    return _stored(xs, like), tuple(out)
+
+
+_stored.defjvp(_stored_jvp, symbolic_zeros=True)
 
 
 @jax.custom_jvp

@@ -72,6 +72,13 @@ def test_computed_once_is_exact_in_value_and_derivatives(tangents):
     for a, b in zip(J, J_ref):
         assert np.all(np.isfinite(a))
         np.testing.assert_allclose(a, b, rtol=1e-6)
+    # a leaf without a derivative (a symbolic zero tangent) next to one with
+    def partly(x):
+        a, b = computed_once((jax.lax.stop_gradient(x) * 2.0, x * 3.0), x, tangents)
+        return a + b
+
+    np.testing.assert_allclose(jax.jacfwd(partly)(x), 3.0 * np.eye(8), rtol=1e-6)
+    np.testing.assert_allclose(jax.grad(lambda x: jnp.sum(partly(x)))(x), 3.0, rtol=1e-6)
     # and reverse over forward (a Hessian-vector product) still transposes
     hvp = jax.grad(lambda x: jnp.vdot(jax.jvp(lambda x: f(x, y), (x,), (y,))[1], y))(x)
     hvp_ref = jax.grad(lambda x: jnp.vdot(jax.jvp(lambda x: reference(x, y), (x,), (y,))[1],
