@@ -110,8 +110,8 @@ def nearest_hit(prims: list[Primitive], o: Vec3, d: Vec3) -> Hit:
     P = o + d * t
     centre, _, _, normal = at
     N_out = normal
-    if any(p.is_sphere for p in prims):
-        on_sphere = _on_sphere(prims, index)
+    on_sphere = any_object(index, [p.is_sphere for p in prims])
+    if on_sphere is not None:
         N_out = select(on_sphere, safe_normalize(P - centre), N_out)
     return Hit(hit, t, index, P, N_out)
 
@@ -122,10 +122,13 @@ def _stopped(prim: Primitive) -> Primitive:
         for f in ("center", "radius", "point", "normal") if getattr(prim, f) is not None})
 
 
-def _on_sphere(prims: list[Primitive], index: Array) -> Array:
+def any_object(index: Array, flags: list[bool]) -> Array | None:
+    """Whether each ray hit an object whose static flag is set (None: no object has it)."""
+    if not any(flags):
+        return None
     out = jnp.zeros(index.shape, bool)
-    for k, prim in enumerate(prims):
-        if prim.is_sphere:
+    for k, flag in enumerate(flags):
+        if flag:
             out = out | (index == k)
     return out
 
@@ -169,8 +172,9 @@ def _hit_distance_jvp(kinds, primals, tangents):
             t_sphere = jnp.where(t0 > 0, t0, t1)
         if not all(kinds):
             t_plane, _ = plane_root(o, d, point, normal)
-        on_sphere = _on_sphere([Primitive(k) for k in kinds], index)
-        return jnp.where(index >= 0, jnp.where(on_sphere, t_sphere, t_plane), 0.0)
+        on_sphere = any_object(index, list(kinds))
+        root_t = t_plane if on_sphere is None else jnp.where(on_sphere, t_sphere, t_plane)
+        return jnp.where(index >= 0, root_t, 0.0)
 
     # root is elementwise over the rays, so its VJP of ones is each ray's partial
     # derivatives: stored once, tangents (jacfwd's batched ones too) are combined with

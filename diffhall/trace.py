@@ -22,7 +22,15 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import hall
-from .intersect import Primitive, by_object, crossings, nearest_hit, offset_origin, primitives
+from .intersect import (
+    Primitive,
+    any_object,
+    by_object,
+    crossings,
+    nearest_hit,
+    offset_origin,
+    primitives,
+)
 from .safe import dot, inverse_norm, pow_partials, reflect, refract, safe_norm, safe_normalize
 from .scene import Scene
 from .stored import computed_once
@@ -112,17 +120,6 @@ def checker_parity(P: Vec3, size: Array) -> Array:
     return jnp.mod(cells, 2.0) == 1.0
 
 
-def _any_object(index: Array, flags: list[bool]) -> Array | None:
-    """Whether each ray hit an object whose static flag is set (None: no object has it)."""
-    if not any(flags):
-        return None
-    out = jnp.zeros(index.shape, bool)
-    for k, flag in enumerate(flags):
-        if flag:
-            out = out | (index == k)
-    return out
-
-
 # --------------------------------------------------------------------------- one hit
 
 
@@ -184,12 +181,12 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
     T_near = _where(inside, T_mat, T_med)
     T_far = _where(inside, T_med, T_mat)
     F_dr = at_colour(mats.F_dr_a, "F_dr_a")
-    checker = _any_object(h.index, mats.checker)
+    checker = any_object(h.index, mats.checker)
     if checker is not None:
         checker = checker & checker_parity(h.P, by_object(h.index, mats.checker_size))
         F_dr = _where(checker, at_colour(mats.F_dr_b, "F_dr_b"), F_dr)
     F_sr, F_st = at_colour(mats.F_sr, "F_sr"), at_colour(mats.F_st, "F_st")
-    dielectric = _any_object(h.index, mats.dielectric)
+    dielectric = any_object(h.index, mats.dielectric)
     if dielectric is not None:
         R = hall.dielectric_reflectance(N, V, eta_near, eta_far)
         F_sr = _where(dielectric, tuple(F * R for F in F_sr), F_sr)
