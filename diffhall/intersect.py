@@ -183,7 +183,10 @@ def _hit_distance_jvp(kinds, primals, tangents):
     partials = computed_once(pullback(jnp.ones_like(t)), t)
     terms = [g * x for g, x in zip(jax.tree.leaves(partials), jax.tree.leaves((do, dd, dat)))
              if not isinstance(x, SymbolicZero)]
-    return t, sum(terms) if terms else jnp.zeros_like(t)
+    # the primal through _hit_distance again, so that outer derivatives (nested jvp,
+    # Hessians) reach its rule too: t itself, a stopped search, has none
+    return (_hit_distance(kinds, t, index, o, d, at),
+            sum(terms) if terms else jnp.zeros_like(t))
 
 
 _hit_distance.defjvp(_hit_distance_jvp, symbolic_zeros=True)

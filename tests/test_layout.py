@@ -178,6 +178,14 @@ def test_specular_factors_hand_written_jvp_equals_jax():
         want_grads = jax.vjp(_plain_specular_factors, *args)[1](ct)
         for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
+        more = tuple(jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape)), a)
+                     for a in args)
+
+        def second(f):  # nested jvp: the second directional derivative
+            return jax.jvp(lambda *a: jax.jvp(f, a, tangents)[1], args, more)[1]
+
+        for a, b in zip(second(specular_factors), second(_plain_specular_factors)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
 
 
 def _plain_nearest_hit(prims, o, d):
@@ -242,4 +250,15 @@ def test_nearest_hit_derivative_is_the_hit_objects_alone():
         grads = jax.vjp(outputs(nearest_hit), *args)[1](ct)
         want_grads = jax.vjp(outputs(_plain_nearest_hit), *args)[1](ct)
         for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
+        # second order (nested jvp, as in Hessians): the outer derivative must reach the
+        # custom rule's primal too
+        more = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=jnp.shape(a))), args)
+
+        def second(hit_fn):
+            return jax.jvp(lambda *a: jax.jvp(outputs(hit_fn), a, tangents)[1], args, more)[1]
+
+        mine, want = second(nearest_hit), second(_plain_nearest_hit)
+        assert float(jnp.max(jnp.abs(want[1]))) > 1
+        for a, b in zip(mine[1:], want[1:]):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
