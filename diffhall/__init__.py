@@ -1,6 +1,6 @@
 """diffhall: a differentiable renderer of the Hall illumination model, in JAX."""
 
-from .derivatives import derivative_image
+from .derivatives import derivative_image, derivative_images
 from .display import diverging, image_grid, show, show_derivative, tonemap
 from .gradient import loss_and_grad, squared_error
 from .images import load_image, save_image, srgb_decode, srgb_encode
@@ -35,6 +35,7 @@ __all__ = [
     "Spheres",
     "TERMS",
     "derivative_image",
+    "derivative_images",
     "diverging",
     "dumps_scene",
     "image_grid",

@@ -4,8 +4,8 @@ A derivative image has the render's shape (H, W, C): pixel (r, c) channel k hold
 dI[r, c, k]/dp, the change of that pixel's radiance per unit change of the
 parameter at ``path`` (a path of SPEC.md §4, as ``scene.get`` takes it). It is
 computed exactly by forward-mode differentiation (``jax.jvp``): one pass through
-the renderer per parameter component, no finite differences and no reverse-mode
-memory.
+the renderer carries a tangent per parameter component, no finite differences and no
+reverse-mode memory.
 
 A parameter with several components (a colour ``(C,)``, a checker ``(2, C)``, a
 light position ``(4,)``) gives either
@@ -19,29 +19,145 @@ light position ``(4,)``) gives either
 The derivatives follow the renderer's conventions where the true derivative is
 undefined (README "Gradients", :mod:`diffhall.safe`): edges of objects, shadows and
 checker cells do not move, and the w of a light's position has derivative 0.
+
+:func:`derivative_images` takes several paths at once: the images of all their
+components come from one pass through the renderer (a Jacobian in forward mode).
+
+Only the arrays that hold the paths are differentiated, and in two nested
+``jax.jvp``s: the outer one for the parameters that move rays (cameras, spheres,
+planes, indices of refraction), the inner one for those that only shade. A ray's
+origin and direction, its hit, normal and distance then carry tangents only for
+the first kind: ``jax.jacfwd`` of the render gives every tangent a place in them.
+On the bench scene at 256², the benchmark's 12 parameters (11 shading ones and the
+glass's eta) took 0.66 s this way against 0.91 s by ``jax.jacfwd`` (same process,
+interleaved medians).
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .render import DEFAULT_TILE_SIZE, render
-from .scene import Scene, SceneError
+from .scene import Scene, SceneError, _locate
 
 
-@functools.partial(jax.jit, static_argnames=("camera", "tile_size"))
-def _along_tangents(scene: Scene, tangents: Scene, camera: int, tile_size: int) -> Array:
-    """The render's derivative along each of a batch of tangent scenes: (K, H, W, C)."""
+def _moves_rays(scene: Scene) -> Scene:
+    """The scene's structure with leaves True where a parameter can move a ray (change
+    an origin or a direction down the tree): cameras, spheres, planes and the indices of
+    refraction. The rest (coefficients, exponents, colours, lights, transmittances)
+    only shade: the rays do not depend on them."""
+    spec = jax.tree.map(lambda _: False, scene)
+    return eqx.tree_at(
+        lambda s: (s.cameras, s.spheres, s.planes, s.materials.eta, s.medium.eta), spec,
+        replace_fn=lambda x: jax.tree.map(lambda _: True, x))
 
-    def along(tangent):
-        image = lambda s: render(s, camera, tile_size=tile_size)
-        return jax.jvp(image, (scene,), (tangent,))[1]
 
-    return jax.vmap(along)(tangents)
+def _leaf_of(scene: Scene, path: str) -> int:
+    """The index, in ``jax.tree.leaves(scene)``, of the array that holds ``path``."""
+    leaves, treedef = jax.tree.flatten(scene)
+    return _locate(scene, path)[0](jax.tree.unflatten(treedef, list(range(len(leaves)))))
+
+
+@functools.partial(jax.jit, static_argnames=("shading_leaves", "moving_leaves", "camera",
+                                             "tile_size"))
+def _along_tangents(scene: Scene, shading: tuple, moving: tuple,
+                    shading_leaves: tuple[int, ...], moving_leaves: tuple[int, ...],
+                    camera: int, tile_size: int) -> tuple[Array, Array]:
+    """The render's derivatives along two batches of tangents of some of the scene's
+    leaves: ``shading`` (per leaf of ``shading_leaves``, tangents (K_s, *leaf.shape)),
+    which do not move rays, and ``moving`` (likewise, K_m, leaves that do). Returns
+    images (K_s, H, W, C) and (K_m, H, W, C).
+
+    Only those leaves are differentiated: the outer ``jvp`` with respect to the
+    ``moving`` ones, the inner one (inside it) with respect to the ``shading`` ones,
+    so the inner tangents never enter the ray geometry and only the K_m outer ones
+    do. The outer derivative of the inner tangents (second order) is not used, and
+    XLA does not compute it (dead code)."""
+    leaves, treedef = jax.tree.flatten(scene)
+
+    def image(rays: tuple, rest: tuple) -> Array:
+        new = list(leaves)
+        for i, x in zip(moving_leaves + shading_leaves, rays + rest):
+            new[i] = x
+        return render(jax.tree.unflatten(treedef, new), camera, tile_size=tile_size)
+
+    rays0 = tuple(leaves[i] for i in moving_leaves)
+    rest0 = tuple(leaves[i] for i in shading_leaves)
+
+    def shaded(rays: tuple) -> tuple[Array, Array]:
+        """The image and its derivatives along the shading tangents."""
+        if not shading_leaves:
+            value = image(rays, rest0)
+            return value, jnp.zeros((0, *value.shape), value.dtype)
+
+        def along(t):
+            return jax.jvp(lambda rest: image(rays, rest), (rest0,), (t,))
+
+        return jax.vmap(along, out_axes=(None, 0))(shading)
+
+    if not moving_leaves:
+        _, d_shading = shaded(rays0)
+        return d_shading, jnp.zeros((0, *d_shading.shape[1:]), d_shading.dtype)
+
+    def along_rays(t):
+        (_, d_shading), (d_moving, _) = jax.jvp(shaded, (rays0,), (t,))
+        return d_shading, d_moving
+
+    return jax.vmap(along_rays, out_axes=(None, 0))(moving)
+
+
+def _components(scene: Scene, path: str, direction: ArrayLike | None) -> Array:
+    """The tangent directions for ``path``: its unit components (K, *p.shape), or the
+    one ``direction`` (1, *p.shape)."""
+    p = scene.get(path)
+    if direction is None:
+        return jnp.eye(p.size, dtype=p.dtype).reshape(p.size, *p.shape)
+    direction = jnp.asarray(direction, dtype=p.dtype)
+    try:
+        direction = jnp.broadcast_to(direction, p.shape)
+    except ValueError:
+        raise SceneError(
+            f"{path}: direction of shape {direction.shape} does not fit the "
+            f"parameter's shape {p.shape}"
+        ) from None
+    return direction[None]
+
+
+def _images(scene: Scene, paths: Sequence[str], directions: Sequence[Array],
+            camera: str | int | None, tile_size: int) -> list[Array]:
+    """The derivative images (K_i, H, W, C) along each path's directions (K_i, *p.shape)."""
+    leaves = jax.tree.leaves(scene)
+    moves = jax.tree.leaves(_moves_rays(scene))
+    touched = {i: [] for i in sorted({_leaf_of(scene, p) for p in paths})}
+    rows = []  # per path: (leaf, first row, rows)
+    n_rows = {False: 0, True: 0}
+    for path, d in zip(paths, directions):
+        i = _leaf_of(scene, path)
+        # the path's directions as tangents of its whole leaf (zero elsewhere in it)
+        zero = jax.tree.map(jnp.zeros_like, scene)
+        tangents = jax.vmap(lambda t, path=path: jax.tree.leaves(zero.set(path, t))[i])(d)
+        rows.append((moves[i], n_rows[moves[i]], len(d)))
+        touched[i].append((n_rows[moves[i]], tangents))
+        n_rows[moves[i]] += len(d)
+    batches = {False: [], True: []}
+    for i, parts in touched.items():
+        group = moves[i]
+        batch = jnp.zeros((n_rows[group], *leaves[i].shape), leaves[i].dtype)
+        for first, t in parts:
+            batch = batch.at[first:first + len(t)].set(t)
+        batches[group].append((i, batch))
+    shading, moving = batches[False], batches[True]
+    images = dict(zip((False, True), _along_tangents(
+        scene, tuple(b for _, b in shading), tuple(b for _, b in moving),
+        tuple(i for i, _ in shading), tuple(i for i, _ in moving),
+        scene.camera_index(camera), int(tile_size))))
+    return [images[group][first:first + k] for group, first, k in rows]
 
 
 def derivative_image(
@@ -60,29 +176,40 @@ def derivative_image(
     of the directional derivative along it. ``camera`` and ``tile_size`` are as for
     :func:`diffhall.render`.
 
-    Compiled once per scene structure and number of images, not per path: the
-    parameter is picked by a tangent that is zero everywhere else in the scene.
+    Compiled once per scene structure, number of images and array the path lives in,
+    not per path: ``materials.red.k_dr`` and ``materials.glass.k_dr`` (both in the
+    materials' k_dr) share one compilation, picked by a tangent that is zero in the
+    other materials.
     """
+    (images,) = _images(scene, [path], [_components(scene, path, direction)], camera,
+                        tile_size)
     p = scene.get(path)
-    cam = scene.camera_index(camera)
-    if direction is None:
-        directions = jnp.eye(p.size, dtype=p.dtype).reshape(p.size, *p.shape)
-    else:
-        direction = jnp.asarray(direction, dtype=p.dtype)
-        try:
-            direction = jnp.broadcast_to(direction, p.shape)
-        except ValueError:
-            raise SceneError(
-                f"{path}: direction of shape {direction.shape} does not fit the "
-                f"parameter's shape {p.shape}"
-            ) from None
-        directions = direction[None]
-    zero = jax.tree.map(jnp.zeros_like, scene)
-    tangents = jax.vmap(lambda t: zero.set(path, t))(directions)
-    images = _along_tangents(scene, tangents, cam, int(tile_size))
     if direction is not None or p.ndim == 0:
         return images[0]
     return images.reshape(*p.shape, *images.shape[1:])
 
 
-__all__ = ["derivative_image"]
+def derivative_images(
+    scene: Scene,
+    paths: Sequence[str],
+    camera: str | int | None = None,
+    *,
+    tile_size: int = DEFAULT_TILE_SIZE,
+) -> dict[str, Float[Array, "... H W C"]]:
+    """:func:`derivative_image` of every path in ``paths``, all from one forward-mode
+    pass through the renderer: ``{path: images}``, each of the shape
+    :func:`derivative_image` gives it (a Jacobian of the image, grouped by parameter).
+
+    Compiled once per scene structure, number of components and set of arrays the
+    paths live in, as :func:`derivative_image`. A path given twice is refused.
+    """
+    paths = list(paths)
+    if len(set(paths)) != len(paths):
+        raise SceneError(f"derivative_images: a path is given twice in {paths}")
+    images = _images(scene, paths, [_components(scene, p, None) for p in paths], camera,
+                     tile_size)
+    return {path: x[0] if scene.get(path).ndim == 0 else x.reshape(
+        *scene.get(path).shape, *x.shape[1:]) for path, x in zip(paths, images)}
+
+
+__all__ = ["derivative_image", "derivative_images"]

@@ -1,0 +1,83 @@
+"""``dh.derivative_images`` (and ``dh.derivative_image``) against ``jax.jacfwd``.
+
+``derivative_images`` differentiates the parameters that move rays and the others in
+two nested forward-mode passes (see :mod:`diffhall.derivatives`); ``jax.jacfwd`` of
+the render differentiates all of them at once. In float64 the two agree to rounding,
+for every parameter path of a scene that refracts, in one call.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_gradients import gradient_scene
+
+import diffhall as dh
+from diffhall.derivatives import _along_tangents
+
+RTOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """The scene (float64) and jax.jacfwd of its render, each leaf's Jacobian laid out
+    as (*leaf.shape, H, W, C) in a scene of the same structure (so ``.get`` works)."""
+    with jax.enable_x64(True):
+        scene = gradient_scene()
+        J = jax.jit(jax.jacfwd(lambda s: dh.render(s)))(scene)
+        J = jax.tree.map(lambda x: jnp.moveaxis(x, (0, 1, 2), (-3, -2, -1)), J)
+        return scene, J
+
+
+def _assert_close(have, want, path):
+    scale = float(jnp.max(jnp.abs(want)))
+    assert have.shape == want.shape, path
+    assert bool(jnp.all(jnp.isfinite(have))), path
+    np.testing.assert_allclose(np.asarray(have), np.asarray(want), rtol=RTOL,
+                               atol=RTOL * max(scale, 1e-3), err_msg=path)
+
+
+def test_every_path_at_once_equals_jacfwd(reference):
+    scene, J = reference
+    paths = scene.paths()
+    with jax.enable_x64(True), jax.debug_nans(True):
+        images = dh.derivative_images(scene, paths)
+        assert list(images) == paths
+        for path in paths:
+            _assert_close(images[path], J.get(path), path)
+        # not trivially equal: both kinds of parameter move the image
+        for path in ("materials.glass.eta", "objects.0.center", "cameras.default.eye",
+                     "materials.red.k_dr", "lights.1.position", "medium.T"):
+            assert float(jnp.max(jnp.abs(images[path]))) > 1e-3, path
+
+
+def test_one_kind_of_parameter_only(reference):
+    """Paths that only shade, and paths that only move rays (one of the two nested
+    passes is then empty); two paths of the same array (the materials' k_dr)."""
+    scene, J = reference
+    with jax.enable_x64(True):
+        for paths in (["materials.red.k_dr", "materials.glass.k_dr", "lights.0.color"],
+                      ["materials.glass.eta", "objects.2.normal"]):
+            images = dh.derivative_images(scene, paths)
+            for path in paths:
+                _assert_close(images[path], J.get(path), path)
+        one = dh.derivative_image(scene, "materials.glass.eta")
+        _assert_close(one, J.get("materials.glass.eta"), "derivative_image")
+
+
+def test_same_array_shares_one_compilation():
+    scene = gradient_scene()
+    dh.derivative_image(scene, "materials.red.k_sr")
+    compiled = _along_tangents._cache_size()
+    dh.derivative_image(scene, "materials.glass.k_sr")
+    assert _along_tangents._cache_size() == compiled
+
+
+def test_bad_paths_are_refused():
+    scene = gradient_scene()
+    with pytest.raises(dh.SceneError, match="twice"):
+        dh.derivative_images(scene, ["materials.red.k_dr", "materials.red.k_dr"])
+    with pytest.raises(dh.SceneError, match="unknown material"):
+        dh.derivative_images(scene, ["materials.blue.k_dr"])
