@@ -47,7 +47,7 @@ FIT_START = {"materials.diffuse.k_dr": 0.6, "materials.plastic.k_sr": 0.2,
              "materials.mirror.k_sr": 0.7}
 """The 3-parameter Levenberg–Marquardt fit: true values (those of bench.toml) and start."""
 
-CASES = ("forward", "gradient", "gradient_jax", "jacobian", "fit")
+CASES = ("forward", "gradient", "gradient_jax", "jacobian", "jacobian_jax", "fit")
 
 
 def _status_kb(field: str) -> int:
@@ -165,6 +165,12 @@ def run_case(case: str, size: int, repeats: int, scene_path: Path,
 
             fn, args = jit(jax.grad(loss)), (scene.materials,)
         elif case == "jacobian":
+            # the 12 parameters' derivative images, by dh.derivative_images
+            fn, args = jit(lambda s: dh.derivative_images(s, JACOBIAN_PARAMS)), (scene,)
+            out["parameters"] = list(JACOBIAN_PARAMS)
+            out["n_parameters"] = int(flat_params(scene).size)
+        elif case == "jacobian_jax":
+            # the same Jacobian, as jax.jacfwd of dh.render
             fn = jit(jax.jacfwd(lambda theta: dh.render(set_params(scene, theta)).ravel()))
             args = (flat_params(scene),)
             out["parameters"] = list(JACOBIAN_PARAMS)

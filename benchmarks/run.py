@@ -2,10 +2,11 @@
 
 Every case (forward render, reverse-mode MSE gradient with respect to the
 materials — by ``dh.loss_and_grad`` ("gradient") and by ``jax.grad`` of the loss of
-``dh.render`` ("gradient_jax") — forward-mode Jacobian for 12 scalar parameters, a
-3-parameter Levenberg–Marquardt fit) runs on ``data/scenes/bench.toml`` in a fresh process
-(``benchmarks/cases.py``), so its peak memory is its own. Prints a table and
-writes everything to JSON (``--out``).
+``dh.render`` ("gradient_jax") — forward-mode Jacobian for 12 scalar parameters — by
+``dh.derivative_images`` ("jacobian") and by ``jax.jacfwd`` of ``dh.render``
+("jacobian_jax") — a 3-parameter Levenberg–Marquardt fit) runs on
+``data/scenes/bench.toml`` in a fresh process (``benchmarks/cases.py``), so its peak
+memory is its own. Prints a table and writes everything to JSON (``--out``).
 
 What each figure counts:
 
@@ -163,6 +164,9 @@ def summarise(report: dict) -> dict:
     for size in sorted({r["size"] for r in ok if r["case"] == "jacobian"}):
         check(f"jacobian / forward ({size}²)", get("jacobian", size, "over_forward"),
               TARGETS["jacobian_over_forward"])
+    for size in sorted({r["size"] for r in ok if r["case"] == "jacobian_jax"}):
+        check(f"jacobian by jax.jacfwd / forward ({size}²)",
+              get("jacobian_jax", size, "over_forward"), TARGETS["jacobian_over_forward"])
     compile_size = 256 if get("forward", 256, "compile_s") is not None else min(
         (r["size"] for r in ok), default=None)
     check(f"compile forward ({compile_size}²) [s]",

@@ -45,6 +45,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .render import DEFAULT_TILE_SIZE, render
 from .scene import Scene, SceneError, _locate
+from .stored import forward_only
 
 
 def _moves_rays(scene: Scene) -> Scene:
@@ -80,15 +81,14 @@ def _along_tangents(scene: Scene, shading: tuple, moving: tuple,
     do. The outer derivative of the inner tangents (second order) is not used, and
     XLA does not compute it (dead code)."""
     leaves, treedef = jax.tree.flatten(scene)
+    rays0 = tuple(leaves[i] for i in moving_leaves)
+    rest0 = tuple(leaves[i] for i in shading_leaves)
 
     def image(rays: tuple, rest: tuple) -> Array:
         new = list(leaves)
         for i, x in zip(moving_leaves + shading_leaves, rays + rest):
             new[i] = x
         return render(jax.tree.unflatten(treedef, new), camera, tile_size=tile_size)
-
-    rays0 = tuple(leaves[i] for i in moving_leaves)
-    rest0 = tuple(leaves[i] for i in shading_leaves)
 
     def shaded(rays: tuple) -> tuple[Array, Array]:
         """The image and its derivatives along the shading tangents."""
@@ -101,15 +101,16 @@ def _along_tangents(scene: Scene, shading: tuple, moving: tuple,
 
         return jax.vmap(along, out_axes=(None, 0))(shading)
 
-    if not moving_leaves:
-        _, d_shading = shaded(rays0)
-        return d_shading, jnp.zeros((0, *d_shading.shape[1:]), d_shading.dtype)
-
     def along_rays(t):
         (_, d_shading), (d_moving, _) = jax.jvp(shaded, (rays0,), (t,))
         return d_shading, d_moving
 
-    return jax.vmap(along_rays, out_axes=(None, 0))(moving)
+    # traced for forward mode alone: tangents are stored the faster, forward-only way
+    with forward_only():
+        if not moving_leaves:
+            _, d_shading = shaded(rays0)
+            return d_shading, jnp.zeros((0, *d_shading.shape[1:]), d_shading.dtype)
+        return jax.vmap(along_rays, out_axes=(None, 0))(moving)
 
 
 def _components(scene: Scene, path: str, direction: ArrayLike | None) -> Array:

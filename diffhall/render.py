@@ -17,7 +17,7 @@ import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
-from . import sharding
+from . import sharding, stored
 from .camera import primary_directions
 from .scene import Camera, Scene
 from .trace import TERMS, trace_rays
@@ -80,8 +80,12 @@ def _terms_flat(
     return {k: v.reshape(n_tiles * tile_size, -1)[:n_pixels] for k, v in out.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("camera", "tile_size", "progress", "mesh"))
-def _render(scene: Scene, camera: int, tile_size: int, progress=None, mesh=None) -> Array:
+@functools.partial(jax.jit, static_argnames=("camera", "tile_size", "progress", "mesh",
+                                             "forward_only"))
+def _render(scene: Scene, camera: int, tile_size: int, progress=None, mesh=None,
+            forward_only: bool = False) -> Array:
+    # forward_only: stored.is_forward_only() where render was called, which decides how
+    # the trace stores tangents: a static argument, so each way has its own compilation
     cam = scene.cameras[camera]
     image = _terms_flat(scene, cam, tile_size, progress, mesh, split=False)["image"]
     return image.reshape(cam.height, cam.width, -1)
@@ -113,7 +117,8 @@ def render(
     """
     if mesh is not None:
         progress = None
-    return _render(scene, scene.camera_index(camera), int(tile_size), progress, mesh)
+    return _render(scene, scene.camera_index(camera), int(tile_size), progress, mesh,
+                   stored.is_forward_only())
 
 
 def render_terms(

@@ -8,6 +8,8 @@ for every parameter path of a scene that refracts, in one call.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -81,3 +83,19 @@ def test_bad_paths_are_refused():
         dh.derivative_images(scene, ["materials.red.k_dr", "materials.red.k_dr"])
     with pytest.raises(dh.SceneError, match="unknown material"):
         dh.derivative_images(scene, ["materials.blue.k_dr"])
+
+
+def test_reverse_mode_still_works_after_a_forward_only_trace():
+    """derivative_images traces the render for forward mode alone (tangents stored in a
+    way reverse mode cannot transpose); the render traced for reverse mode afterwards
+    is a compilation of its own, and both modes agree: the sum over pixels of a
+    derivative image is the gradient of the image's sum."""
+    with jax.enable_x64(True):
+        scene = gradient_scene()
+        # a structure of its own (6 x 5 pixels): no render of it was traced before
+        scene = scene.replace(cameras=(dataclasses.replace(scene.cameras[0], width=6,
+                                                           height=5),))
+        d_image = dh.derivative_images(scene, ["materials.red.k_dr", "objects.1.radius"])
+        grad = jax.grad(lambda s: jnp.sum(dh.render(s)))(scene)
+        for path, x in d_image.items():
+            np.testing.assert_allclose(float(grad.get(path)), float(jnp.sum(x)), rtol=RTOL)

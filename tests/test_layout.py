@@ -86,6 +86,33 @@ def test_computed_once_is_exact_in_value_and_derivatives(tangents):
     np.testing.assert_allclose(hvp, hvp_ref, rtol=1e-5, atol=1e-6)
 
 
+def test_computed_once_forward_only_is_exact_in_forward_mode_and_refuses_reverse():
+    """Traced inside stored.forward_only(), tangents are stored by a division that is
+    not linear in them: jvp and jacfwd (also nested) are exact, and reverse mode fails
+    to transpose rather than giving a wrong gradient."""
+    from diffhall.stored import forward_only, is_forward_only
+
+    x = jnp.asarray(RNG.normal(size=8), jnp.float32)
+    y = jnp.asarray(RNG.normal(size=8), jnp.float32)
+    reference = lambda x, y: jnp.sin(x) * y + jnp.where(x > 0, 0.0, x)  # noqa: E731
+    assert not is_forward_only()
+    with forward_only():
+        assert is_forward_only()
+        np.testing.assert_array_equal(_f(x, y), reference(x, y))
+        for a, b in zip(jax.jacfwd(_f, argnums=(0, 1))(x, y),
+                        jax.jacfwd(reference, argnums=(0, 1))(x, y)):
+            np.testing.assert_allclose(a, b, rtol=1e-6)
+        second = jax.jvp(lambda x: jax.jvp(lambda x: _f(x, y), (x,), (y,))[1], (x,), (y,))[1]
+        want = jax.jvp(lambda x: jax.jvp(lambda x: reference(x, y), (x,), (y,))[1], (x,),
+                       (y,))[1]
+        np.testing.assert_allclose(second, want, rtol=1e-5, atol=1e-6)
+        with pytest.raises(Exception, match="transposed"):
+            jax.grad(lambda x: jnp.sum(_f(x, y)))(x)
+    assert not is_forward_only()
+    g = jax.grad(lambda x: jnp.sum(_f(x, y)))(x)  # outside, reverse mode works again
+    np.testing.assert_allclose(g, jax.grad(lambda x: jnp.sum(reference(x, y)))(x), rtol=1e-6)
+
+
 @pytest.mark.parametrize("depth", [0, 1, 2, 3, 5])
 def test_schedule_traces_every_node_once_from_its_parents_record(depth):
     """Play the schedule on a stack of labels: every node of the full tree is traced
