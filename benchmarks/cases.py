@@ -12,6 +12,9 @@ process so that its peak memory is its own:
 compilation (``compile_cpu_s``: the CPU time it took, less sensitive to other load
 on the machine; for the fit, the whole first fit). ``times_s`` are wall-clock
 times of the compiled function after one warm-up call; ``median_s`` is their median.
+
+``python -m benchmarks.cases interleaved SIZE`` instead times forward, gradient and
+jacobian side by side in one process (:func:`run_interleaved`).
 """
 
 from __future__ import annotations
@@ -194,9 +197,42 @@ def run_case(case: str, size: int, repeats: int, scene_path: Path,
     return out
 
 
+INTERLEAVED = ("forward", "gradient", "jacobian")
+"""The cases :func:`run_interleaved` times side by side."""
+
+
+def run_interleaved(size: int, repeats: int, scene_path: Path) -> dict:
+    """forward, gradient (``dh.loss_and_grad``) and jacobian (``dh.derivative_images``),
+    compiled in one process and timed round-robin: each round runs each case once, so
+    the ratios to the forward compare runs made seconds apart, under the same load.
+    ``ratio_median``: the median over rounds of each round's time / its forward's."""
+    import jax
+
+    import diffhall as dh
+
+    scene = load_bench_scene(size, scene_path)
+    target = dh.render(scene.set("materials.diffuse.k_dr", 0.7))
+    fns = {"forward": jax.jit(lambda s: dh.render(s)),
+           "gradient": jax.jit(lambda s: dh.loss_and_grad(s, target, wrt=_materials)),
+           "jacobian": jax.jit(lambda s: dh.derivative_images(s, JACOBIAN_PARAMS))}
+    compiled = {k: f.lower(scene).compile() for k, f in fns.items()}
+    for fn in compiled.values():
+        jax.block_until_ready(fn(scene))  # warm-up
+    times = {k: [] for k in compiled}
+    for _ in range(repeats):
+        for k, fn in compiled.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(scene))
+            times[k].append(time.perf_counter() - t)
+    return dict(case="interleaved", size=size, repeats=repeats, times_s=times,
+                median_s={k: statistics.median(v) for k, v in times.items()},
+                ratio_median={k: statistics.median(a / b for a, b in zip(v, times["forward"]))
+                              for k, v in times.items()})
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("case", choices=CASES)
+    p.add_argument("case", choices=(*CASES, "interleaved"))
     p.add_argument("size", type=int)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--scene", type=Path, default=BENCH_SCENE)
@@ -204,7 +240,10 @@ def main(argv: list[str] | None = None) -> None:
                    help="compile with xla_cpu_use_fusion_emitters=false (per compilation)")
     a = p.parse_args(argv)
     opts = {"xla_cpu_use_fusion_emitters": False} if a.legacy_emitters else None
-    out = run_case(a.case, a.size, a.repeats, a.scene, opts)
+    if a.case == "interleaved":
+        out = run_interleaved(a.size, a.repeats, a.scene)
+    else:
+        out = run_case(a.case, a.size, a.repeats, a.scene, opts)
     sys.stdout.flush()
     print(json.dumps(out))
 

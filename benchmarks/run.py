@@ -18,7 +18,11 @@ What each figure counts:
   queries / forward time. Mitsuba's count is an upper bound: pixels x spp x (4
   path segments + 3 emitter rays) at max_depth 4;
 - peak = peak resident memory of the process while the timed runs ran (VmHWM reset
-  just before them); temp = peak - resident memory before them.
+  just before them); temp = peak - resident memory before them;
+- interleaved (``--interleaved-repeats``, 0 to skip): forward, gradient and jacobian
+  compiled in one process per size and timed round-robin, each round's ratios to its
+  own forward run, and their medians. Separate processes run minutes apart, and on
+  a shared machine their speed drifts; these ratios compare runs seconds apart.
 """
 
 from __future__ import annotations
@@ -72,7 +76,8 @@ def _subprocess_json(args: list[str], timeout: float) -> dict:
     return json.loads(lines[-1])
 
 
-def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=None) -> dict:
+def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=None,
+            interleaved_repeats=0) -> dict:
     results = []
 
     def keep(r):  # each finished case is on disk at once, so a long run loses nothing
@@ -105,6 +110,14 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
             r.setdefault("size", legacy_size)
             r["emitters"] = "legacy"
             keep(r)
+    interleaved = []
+    for size in sizes if interleaved_repeats else ():
+        print(f"  running forward, gradient and jacobian interleaved at {size}x{size} ...",
+              file=sys.stderr, flush=True)
+        interleaved.append(_subprocess_json(
+            ["benchmarks.cases", "interleaved", str(size), "--repeats",
+             str(interleaved_repeats), "--scene", str(scene)], timeout))
+        interleaved[-1].setdefault("size", size)
     peer_result = None
     if peer:
         peer_size = 256 if 256 in sizes else max(sizes)
@@ -112,7 +125,7 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
               flush=True)
         peer_result = _subprocess_json(["benchmarks.mitsuba_peer", str(peer_size),
                                         str(repeats)], timeout)
-    return {"results": results, "peer": peer_result}
+    return {"results": results, "interleaved": interleaved, "peer": peer_result}
 
 
 def summarise(report: dict) -> dict:
@@ -167,6 +180,11 @@ def summarise(report: dict) -> dict:
     for size in sorted({r["size"] for r in ok if r["case"] == "jacobian_jax"}):
         check(f"jacobian by jax.jacfwd / forward ({size}²)",
               get("jacobian_jax", size, "over_forward"), TARGETS["jacobian_over_forward"])
+    for r in report.get("interleaved", []):
+        if "error" not in r:
+            for case in ("gradient", "jacobian"):
+                check(f"{case} / forward, interleaved ({r['size']}²)", r["ratio_median"][case],
+                      TARGETS[f"{case}_over_forward"])
     compile_size = 256 if get("forward", 256, "compile_s") is not None else min(
         (r["size"] for r in ok), default=None)
     check(f"compile forward ({compile_size}²) [s]",
@@ -214,6 +232,18 @@ def print_table(report: dict, file=sys.stdout) -> None:
               f"compilation (first fit {fit['compile_s']:.2f} s), {fit['steps']} steps, "
               f"converged={fit['converged']}, max |fitted - true| = "
               f"{fit['max_abs_error']:.2e}", file=file)
+    interleaved = report.get("interleaved") or []
+    if interleaved:
+        print("\nInterleaved in one process (median s; median of each round's ratio to its "
+              "forward):", file=file)
+    for r in interleaved:
+        if "error" in r:
+            print(f"  {r['size']}²: ERROR {r['error'][:60]}", file=file)
+            continue
+        print(f"  {r['size']}², {r['repeats']} rounds: " + ", ".join(
+            f"{k} {r['median_s'][k]:.4f}" + ("" if k == "forward" else
+                                             f" (× {r['ratio_median'][k]:.2f})")
+            for k in r["median_s"]), file=file)
     peer = report.get("peer")
     print("", file=file)
     if peer is None:
@@ -256,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--legacy-size", type=int, default=256,
                    help="also run forward and gradient compiled with XLA:CPU's legacy "
                         "fusion emitters at this size (0: don't)")
+    p.add_argument("--interleaved-repeats", type=int, default=9,
+                   help="rounds of forward, gradient and jacobian timed side by side in "
+                        "one process per size (0: don't)")
     p.add_argument("--timeout", type=float, default=1800, help="seconds per case")
     a = p.parse_args(argv)
     sizes = [int(s) for s in a.sizes.split(",") if s]
@@ -266,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.time()
     a.out.parent.mkdir(parents=True, exist_ok=True)
     report = run_all(sizes, cases, a.repeats, a.scene, not a.no_peer, a.legacy_size,
-                     a.timeout, partial=a.out)
+                     a.timeout, partial=a.out, interleaved_repeats=a.interleaved_repeats)
     report = summarise(report)
     report["machine"] = dict(platform=platform.platform(), python=platform.python_version(),
                              cpus=os.cpu_count(), load_average=os.getloadavg())
@@ -278,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(report, indent=1) + "\n")
     print(f"\nwrote {a.out}")
-    return 1 if any("error" in r for r in report["results"]) else 0
+    return 1 if any("error" in r for r in report["results"] + report["interleaved"]) else 0
 
 
 if __name__ == "__main__":

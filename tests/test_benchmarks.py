@@ -16,7 +16,7 @@ def test_benchmark_command_writes_json(tmp_path):
     p = subprocess.run(
         [sys.executable, "-m", "benchmarks", "--sizes", "16", "--cases",
          "forward,gradient,jacobian", "--repeats", "1", "--no-peer", "--legacy-size", "0",
-         "--out", str(out)],
+         "--interleaved-repeats", "2", "--out", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )
     assert p.returncode == 0, p.stderr + p.stdout
@@ -33,3 +33,9 @@ def test_benchmark_command_writes_json(tmp_path):
     assert forward["ray_queries"] == 16 * 16 * 1 * 15 * 3
     assert {c["target"] for c in report["targets"]} >= {"forward 256² [s]"}
     assert "median s" in p.stdout and "Mitsuba 3: not run" in p.stdout
+    (interleaved,) = report["interleaved"]
+    assert interleaved["size"] == 16 and interleaved["repeats"] == 2
+    assert all(len(t) == 2 for t in interleaved["times_s"].values())
+    assert interleaved["ratio_median"]["forward"] == 1.0
+    assert interleaved["ratio_median"]["jacobian"] > 0
+    assert "gradient / forward, interleaved (16²)" in {c["target"] for c in report["targets"]}
