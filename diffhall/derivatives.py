@@ -134,19 +134,19 @@ def _images(scene: Scene, paths: Sequence[str], directions: Sequence[Array],
             camera: str | int | None, tile_size: int) -> list[Array]:
     """The derivative images (K_i, H, W, C) along each path's directions (K_i, *p.shape)."""
     leaves = jax.tree.leaves(scene)
-    moves = jax.tree.leaves(_moves_rays(scene))
-    touched = {i: [] for i in sorted({_leaf_of(scene, p) for p in paths})}
-    rows = []  # per path: (leaf, first row, rows)
+    moves = jax.tree.leaves(_moves_rays(scene))  # per leaf: its group (moves rays or not)
+    zero = jax.tree.map(jnp.zeros_like, scene)
+    leaf_of = [_leaf_of(scene, p) for p in paths]
+    touched = {i: [] for i in sorted(set(leaf_of))}  # per leaf: (first row, tangents)
+    rows = []  # per path: (group, first row, number of rows)
     n_rows = {False: 0, True: 0}
-    for path, d in zip(paths, directions):
-        i = _leaf_of(scene, path)
+    for path, d, i in zip(paths, directions, leaf_of):
         # the path's directions as tangents of its whole leaf (zero elsewhere in it)
-        zero = jax.tree.map(jnp.zeros_like, scene)
         tangents = jax.vmap(lambda t, path=path: jax.tree.leaves(zero.set(path, t))[i])(d)
         rows.append((moves[i], n_rows[moves[i]], len(d)))
         touched[i].append((n_rows[moves[i]], tangents))
         n_rows[moves[i]] += len(d)
-    batches = {False: [], True: []}
+    batches = {False: [], True: []}  # per group: (leaf, its tangents for all the rows)
     for i, parts in touched.items():
         group = moves[i]
         batch = jnp.zeros((n_rows[group], *leaves[i].shape), leaves[i].dtype)

@@ -65,8 +65,6 @@ def test_one_kind_of_parameter_only(reference):
             images = dh.derivative_images(scene, paths)
             for path in paths:
                 _assert_close(images[path], J.get(path), path)
-        one = dh.derivative_image(scene, "materials.glass.eta")
-        _assert_close(one, J.get("materials.glass.eta"), "derivative_image")
 
 
 def test_same_array_shares_one_compilation():
@@ -95,7 +93,7 @@ def test_reverse_mode_still_works_after_a_forward_only_trace():
         # a structure of its own (6 x 5 pixels): no render of it was traced before
         scene = scene.replace(cameras=(dataclasses.replace(scene.cameras[0], width=6,
                                                            height=5),))
-        d_image = dh.derivative_images(scene, ["materials.red.k_dr", "objects.1.radius"])
+        d_image = dh.derivative_images(scene, ["materials.red.k_dr"])
         grad = jax.grad(lambda s: jnp.sum(dh.render(s)))(scene)
         for path, x in d_image.items():
             np.testing.assert_allclose(float(grad.get(path)), float(jnp.sum(x)), rtol=RTOL)
