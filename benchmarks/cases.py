@@ -110,9 +110,41 @@ def flat_params(scene):
     return jnp.concatenate([jnp.ravel(scene.get(p)) for p in JACOBIAN_PARAMS])
 
 
+def case_function(case: str, scene, jit):
+    """The jitted function (by ``jit``, e.g. ``jax.jit``) a timed case runs, and its
+    arguments."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import diffhall as dh
+
+    if case == "forward":
+        return jit(lambda s: dh.render(s)), (scene,)
+    if case in ("gradient", "gradient_jax"):
+        target = dh.render(scene.set("materials.diffuse.k_dr", 0.7))
+        if case == "gradient":
+            # the MSE and its gradient with respect to the materials, tile by tile
+            return jit(lambda s: dh.loss_and_grad(s, target, wrt=_materials)), (scene,)
+
+        # the same gradient, as jax.grad of the loss of dh.render
+        def loss(materials):
+            s = eqx.tree_at(lambda s: s.materials, scene, materials)
+            return jnp.mean((dh.render(s) - target) ** 2)
+
+        return jit(jax.grad(loss)), (scene.materials,)
+    if case == "jacobian":
+        # the 12 parameters' derivative images, by dh.derivative_images
+        return jit(lambda s: dh.derivative_images(s, JACOBIAN_PARAMS)), (scene,)
+    if case == "jacobian_jax":
+        # the same Jacobian, as jax.jacfwd of dh.render
+        fn = jit(jax.jacfwd(lambda theta: dh.render(set_params(scene, theta)).ravel()))
+        return fn, (flat_params(scene),)
+    raise SystemExit(f"unknown case {case!r} (known: {', '.join(CASES)})")
+
+
 def run_case(case: str, size: int, repeats: int, scene_path: Path,
              compiler_options: dict | None = None) -> dict:
-    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
@@ -151,35 +183,10 @@ def run_case(case: str, size: int, repeats: int, scene_path: Path,
             max_abs_error=max(abs(float(result.params[k]) - FIT_TRUE[k]) for k in FIT_TRUE),
         )
     else:
-        if case == "forward":
-            fn, args = jit(lambda s: dh.render(s)), (scene,)
-        elif case == "gradient":
-            # the MSE and its gradient with respect to the materials, tile by tile
-            target = dh.render(scene.set("materials.diffuse.k_dr", 0.7))
-            fn = jit(lambda s: dh.loss_and_grad(s, target, wrt=_materials))
-            args = (scene,)
-        elif case == "gradient_jax":
-            # the same gradient, as jax.grad of the loss of dh.render
-            target = dh.render(scene.set("materials.diffuse.k_dr", 0.7))
-
-            def loss(materials):
-                s = eqx.tree_at(lambda s: s.materials, scene, materials)
-                return jnp.mean((dh.render(s) - target) ** 2)
-
-            fn, args = jit(jax.grad(loss)), (scene.materials,)
-        elif case == "jacobian":
-            # the 12 parameters' derivative images, by dh.derivative_images
-            fn, args = jit(lambda s: dh.derivative_images(s, JACOBIAN_PARAMS)), (scene,)
+        fn, args = case_function(case, scene, jit)
+        if case in ("jacobian", "jacobian_jax"):
             out["parameters"] = list(JACOBIAN_PARAMS)
             out["n_parameters"] = int(flat_params(scene).size)
-        elif case == "jacobian_jax":
-            # the same Jacobian, as jax.jacfwd of dh.render
-            fn = jit(jax.jacfwd(lambda theta: dh.render(set_params(scene, theta)).ravel()))
-            args = (flat_params(scene),)
-            out["parameters"] = list(JACOBIAN_PARAMS)
-            out["n_parameters"] = int(args[0].size)
-        else:
-            raise SystemExit(f"unknown case {case!r} (known: {', '.join(CASES)})")
         t, c = time.perf_counter(), time.process_time()
         fn = fn.lower(*args).compile()
         out["compile_s"] = time.perf_counter() - t
@@ -208,21 +215,18 @@ def run_interleaved(size: int, repeats: int, scene_path: Path) -> dict:
     ``ratio_median``: the median over rounds of each round's time / its forward's."""
     import jax
 
-    import diffhall as dh
-
     scene = load_bench_scene(size, scene_path)
-    target = dh.render(scene.set("materials.diffuse.k_dr", 0.7))
-    fns = {"forward": jax.jit(lambda s: dh.render(s)),
-           "gradient": jax.jit(lambda s: dh.loss_and_grad(s, target, wrt=_materials)),
-           "jacobian": jax.jit(lambda s: dh.derivative_images(s, JACOBIAN_PARAMS))}
-    compiled = {k: f.lower(scene).compile() for k, f in fns.items()}
-    for fn in compiled.values():
-        jax.block_until_ready(fn(scene))  # warm-up
-    times = {k: [] for k in compiled}
+    runs = {}
+    for case in INTERLEAVED:
+        fn, args = case_function(case, scene, jax.jit)
+        runs[case] = (fn.lower(*args).compile(), args)
+    for fn, args in runs.values():
+        jax.block_until_ready(fn(*args))  # warm-up
+    times = {k: [] for k in runs}
     for _ in range(repeats):
-        for k, fn in compiled.items():
+        for k, (fn, args) in runs.items():
             t = time.perf_counter()
-            jax.block_until_ready(fn(scene))
+            jax.block_until_ready(fn(*args))
             times[k].append(time.perf_counter() - t)
     return dict(case="interleaved", size=size, repeats=repeats, times_s=times,
                 median_s={k: statistics.median(v) for k, v in times.items()},

@@ -182,7 +182,7 @@ def summarise(report: dict) -> dict:
               get("jacobian_jax", size, "over_forward"), TARGETS["jacobian_over_forward"])
     for r in report.get("interleaved", []):
         if "error" not in r:
-            for case in ("gradient", "jacobian"):
+            for case in (c for c in r["ratio_median"] if c != "forward"):
                 check(f"{case} / forward, interleaved ({r['size']}²)", r["ratio_median"][case],
                       TARGETS[f"{case}_over_forward"])
     compile_size = 256 if get("forward", 256, "compile_s") is not None else min(
