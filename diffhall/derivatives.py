@@ -161,6 +161,12 @@ def _images(scene: Scene, paths: Sequence[str], directions: Sequence[Array],
     return [images[group][first:first + k] for group, first, k in rows]
 
 
+def _per_component(images: Array, p: Array) -> Array:
+    """One image per component of the parameter ``p`` (K = p.size of them): (H, W, C)
+    for a scalar, else (*p.shape, H, W, C)."""
+    return images[0] if p.ndim == 0 else images.reshape(*p.shape, *images.shape[1:])
+
+
 def derivative_image(
     scene: Scene,
     path: str,
@@ -184,10 +190,7 @@ def derivative_image(
     """
     (images,) = _images(scene, [path], [_components(scene, path, direction)], camera,
                         tile_size)
-    p = scene.get(path)
-    if direction is not None or p.ndim == 0:
-        return images[0]
-    return images.reshape(*p.shape, *images.shape[1:])
+    return images[0] if direction is not None else _per_component(images, scene.get(path))
 
 
 def derivative_images(
@@ -209,8 +212,7 @@ def derivative_images(
         raise SceneError(f"derivative_images: a path is given twice in {paths}")
     images = _images(scene, paths, [_components(scene, p, None) for p in paths], camera,
                      tile_size)
-    return {path: x[0] if scene.get(path).ndim == 0 else x.reshape(
-        *scene.get(path).shape, *x.shape[1:]) for path, x in zip(paths, images)}
+    return {path: _per_component(x, scene.get(path)) for path, x in zip(paths, images)}
 
 
 __all__ = ["derivative_image", "derivative_images"]
