@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import statistics
@@ -151,11 +152,13 @@ def run_case(case: str, size: int, repeats: int, scene_path: Path,
     import diffhall as dh
 
     scene = load_bench_scene(size, scene_path)
+    # diffhall's own options (as its entry points compile at the top level), then the
+    # case's
+    options = {**dh.COMPILER_OPTIONS, **(compiler_options or {})}
     out: dict = dict(case=case, size=size, pixels=size * size, depth=scene.depth,
                      spp=scene.spp, lights=int(scene.lights.color.shape[0]),
-                     jax=jax.__version__, compiler_options=compiler_options or {})
-    jit = (lambda f: jax.jit(f, compiler_options=compiler_options)) if compiler_options \
-        else jax.jit
+                     jax=jax.__version__, compiler_options=options)
+    jit = functools.partial(jax.jit, compiler_options=options or None)
 
     if case == "fit":
         import fitting
@@ -215,10 +218,13 @@ def run_interleaved(size: int, repeats: int, scene_path: Path) -> dict:
     ``ratio_median``: the median over rounds of each round's time / its forward's."""
     import jax
 
+    import diffhall as dh
+
     scene = load_bench_scene(size, scene_path)
     runs = {}
     for case in INTERLEAVED:
-        fn, args = case_function(case, scene, jax.jit)
+        fn, args = case_function(
+            case, scene, functools.partial(jax.jit, compiler_options=dh.COMPILER_OPTIONS or None))
         runs[case] = (fn.lower(*args).compile(), args)
     for fn, args in runs.values():
         jax.block_until_ready(fn(*args))  # warm-up
@@ -228,7 +234,8 @@ def run_interleaved(size: int, repeats: int, scene_path: Path) -> dict:
             t = time.perf_counter()
             jax.block_until_ready(fn(*args))
             times[k].append(time.perf_counter() - t)
-    return dict(case="interleaved", size=size, repeats=repeats, times_s=times,
+    return dict(case="interleaved", size=size, repeats=repeats,
+                compiler_options=dh.COMPILER_OPTIONS, times_s=times,
                 median_s={k: statistics.median(v) for k, v in times.items()},
                 ratio_median={k: statistics.median(a / b for a, b in zip(v, times["forward"]))
                               for k, v in times.items()})

@@ -1,5 +1,6 @@
 """diffhall: a differentiable renderer of the Hall illumination model, in JAX."""
 
+from .compiler import COMPILER_OPTIONS
 from .derivatives import derivative_image, derivative_images
 from .display import diverging, image_grid, show, show_derivative, tonemap
 from .gradient import loss_and_grad, squared_error
@@ -22,6 +23,7 @@ from .scene import (
 from .trace import TERMS
 
 __all__ = [
+    "COMPILER_OPTIONS",
     "Camera",
     "DEFAULT_TILE_SIZE",
     "ETA_NAMES",

@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from . import compiler
 from .render import DEFAULT_TILE_SIZE, render
 from .scene import Scene, SceneError, _locate
 from .stored import forward_only
@@ -65,8 +66,8 @@ def _leaf_of(scene: Scene, path: str) -> int:
     return _locate(scene, path)[0](jax.tree.unflatten(treedef, list(range(len(leaves)))))
 
 
-@functools.partial(jax.jit, static_argnames=("shading_leaves", "moving_leaves", "camera",
-                                             "tile_size"))
+@functools.partial(compiler.jit, static_argnames=("shading_leaves", "moving_leaves",
+                                                  "camera", "tile_size"))
 def _along_tangents(scene: Scene, shading: tuple, moving: tuple,
                     shading_leaves: tuple[int, ...], moving_leaves: tuple[int, ...],
                     camera: int, tile_size: int) -> tuple[Array, Array]:

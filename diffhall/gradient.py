@@ -21,8 +21,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from . import compiler
 from .camera import primary_directions
-from .render import DEFAULT_TILE_SIZE, _tile_points
+from .render import DEFAULT_TILE_SIZE, _tile_points, tile_pixels
 from .scene import Scene, SceneError
 from .trace import trace_image_vjp
 from .vec import Vec3
@@ -38,12 +39,12 @@ def _whole_scene(scene: Scene) -> Scene:
     return scene
 
 
-@functools.partial(jax.jit, static_argnames=("pixel_loss", "wrt", "camera", "tile_size"))
+@functools.partial(compiler.jit, static_argnames=("pixel_loss", "wrt", "camera", "tile_size"))
 def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Callable,
                    camera: int, tile_size: int) -> tuple[Array, Any]:
     cam = scene.cameras[camera]
     n_pixels = cam.width * cam.height
-    tile_size = min(tile_size, n_pixels)
+    tile_size = tile_pixels(n_pixels, tile_size)
     n_tiles = -(-n_pixels // tile_size)
     spp = scene.spp
     part = wrt(scene)
@@ -53,8 +54,7 @@ def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Calla
 
     flat_target = target.reshape(n_pixels, -1)
     # the last tile's padding pixels wrap around (as in render) and are weighted 0
-    flat_target = jnp.concatenate(
-        [flat_target, flat_target[: n_tiles * tile_size - n_pixels]], axis=0)
+    flat_target = jnp.resize(flat_target, (n_tiles * tile_size, flat_target.shape[1]))
 
     def one_tile(carry, tile):
         loss, grad = carry

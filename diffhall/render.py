@@ -17,7 +17,7 @@ import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
-from . import sharding, stored
+from . import compiler, sharding, stored
 from .camera import primary_directions
 from .scene import Camera, Scene
 from .trace import TERMS, trace_rays
@@ -26,6 +26,20 @@ from .vec import Vec3
 DEFAULT_TILE_SIZE = 4096
 """Pixels per tile. Large enough to keep the vector units busy, small enough that
 one tile's reverse-mode intermediates stay in the tens of MB."""
+
+
+LANES = 16
+"""Tile sizes are rounded up to a multiple of this many pixels, so that a tile's rays
+fill whole vectors (16 float32 lanes at 512 bits, see :mod:`diffhall.compiler`).
+XLA:CPU computes the lanes left over at a loop's end with other code, whose rounding
+differs (by up to ~1e-5 relative in float32): with whole vectors a pixel's value
+does not depend on where in its tile it falls, and tiling changes nothing."""
+
+
+def tile_pixels(n_pixels: int, tile_size: int) -> int:
+    """The pixels per tile for an image of ``n_pixels``: ``tile_size`` (at most the
+    image) rounded up to a multiple of :data:`LANES`."""
+    return -(-min(tile_size, n_pixels) // LANES) * LANES
 
 
 def _tile_points(camera: Camera, spp: int, tile: Array, tile_size: int) -> tuple[Array, Array]:
@@ -51,9 +65,9 @@ def _terms_flat(
     """Per-pixel terms (H * W, C) for one camera, traced tile by tile (over ``mesh``);
     with ``split=False`` only their sum, as ``{"image": ...}``."""
     n_pixels = camera.width * camera.height
-    tile_size = min(tile_size, n_pixels)
+    tile_size = tile_pixels(n_pixels, tile_size)
     if mesh is not None:
-        tile_size = sharding.sharded_tile_size(n_pixels, tile_size, mesh)
+        tile_size = tile_pixels(n_pixels, sharding.sharded_tile_size(n_pixels, tile_size, mesh))
     n_tiles = -(-n_pixels // tile_size)
     spp = scene.spp
 
@@ -80,8 +94,8 @@ def _terms_flat(
     return {k: v.reshape(n_tiles * tile_size, -1)[:n_pixels] for k, v in out.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("camera", "tile_size", "progress", "mesh",
-                                             "forward_only"))
+@functools.partial(compiler.jit, static_argnames=("camera", "tile_size", "progress", "mesh",
+                                                  "forward_only"))
 def _render(scene: Scene, camera: int, tile_size: int, progress=None, mesh=None,
             forward_only: bool = False) -> Array:
     # forward_only: stored.is_forward_only() where render was called, which decides how
@@ -91,7 +105,7 @@ def _render(scene: Scene, camera: int, tile_size: int, progress=None, mesh=None,
     return image.reshape(cam.height, cam.width, -1)
 
 
-@functools.partial(jax.jit, static_argnames=("camera", "tile_size", "mesh"))
+@functools.partial(compiler.jit, static_argnames=("camera", "tile_size", "mesh"))
 def _render_terms(scene: Scene, camera: int, tile_size: int, mesh=None) -> dict[str, Array]:
     cam = scene.cameras[camera]
     terms = _terms_flat(scene, cam, tile_size, None, mesh)

@@ -25,6 +25,7 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import Array
 
 import diffhall as dh
+from diffhall.compiler import COMPILER_OPTIONS
 from diffhall.sharding import to_host
 
 from . import _params
@@ -103,6 +104,10 @@ def _on_step(token, step, loss) -> None:
         bar.update(1)
         bar.set_postfix(loss=f"{float(loss):.3e}", refresh=False)
 
+# diffhall's compiler options (512-bit vectors on CPUs with AVX-512) for the fit's own
+# compilations, which hold the renders (fits are not traced inside other jits)
+_jit = eqx.filter_jit(compiler_options=COMPILER_OPTIONS or None)
+
 
 def history_capacity(max_steps: int) -> int:
     """The static length of the compiled loss history: a power of two >= max_steps, so
@@ -110,7 +115,7 @@ def history_capacity(max_steps: int) -> int:
     return max(128, 1 << (int(max_steps) - 1).bit_length())
 
 
-@eqx.filter_jit
+@_jit
 def _solve(solver, fn, y0, args, max_steps, capacity, token):
     """Run ``solver`` from ``y0`` for at most ``max_steps`` steps (optimistix's loop)."""
     is_minimiser = isinstance(solver, optx.AbstractMinimiser)
@@ -162,7 +167,7 @@ def _solve(solver, fn, y0, args, max_steps, capacity, token):
     return y, steps, terminate, result, history, y_history
 
 
-@eqx.filter_jit
+@_jit
 def _jacobian(fn, y, args):
     """The residuals and their Jacobian (m, p) with respect to the flat y (forward mode)."""
     flat, unravel = ravel_pytree(y)
@@ -170,7 +175,7 @@ def _jacobian(fn, y, args):
     return residual(flat), jax.jacfwd(residual)(flat)
 
 
-@eqx.filter_jit
+@_jit
 def _reported(params, scene, y, theta0):
     """The reported values (flat, in path order) and their Jacobian with respect to y."""
     flat, unravel = ravel_pytree(y)

@@ -63,9 +63,9 @@ def _target(scene):
 @pytest.mark.parametrize("spp", [1, 4])
 def test_every_leaf_matches_jax_grad(spp):
     with jax.enable_x64(True), jax.debug_nans(True):
-        scene = gradient_scene().replace(spp=spp)  # 8 x 8: tiles of 24 leave padding
+        scene = gradient_scene().replace(spp=spp)  # 8 x 8: tiles of 48 leave padding
         target = _target(scene)
-        loss, grad = dh.loss_and_grad(scene, target, tile_size=24)
+        loss, grad = dh.loss_and_grad(scene, target, tile_size=48)
         want_loss, want_grad = _reference(scene, target, dh.squared_error, None)
         np.testing.assert_allclose(float(loss), float(want_loss), rtol=RTOL)
         np.testing.assert_allclose(float(loss), float(jnp.mean((dh.render(scene) - target) ** 2)),

@@ -3,9 +3,9 @@ tiles, each under ``jax.checkpoint``). Cutting the image must change nothing: th
 image, its reverse-mode gradient and its forward-mode derivatives (also through
 :func:`diffhall.derivative_image`) equal the untiled ones.
 
-8 x 8 = 64 pixels in tiles of 24: three tiles, the last one padded with 8 pixels that
+8 x 8 = 64 pixels in tiles of 48: two tiles, the last one padded with 32 pixels that
 wrap around and are cropped. The default tile size holds the whole image (one tile,
-no ``lax.map``).
+no ``lax.map``). Tile sizes are rounded up to whole vectors (``LANES`` pixels).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from conftest import small_scene
 
 import diffhall as dh
 
-TILE = 24
+TILE = 48
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +60,20 @@ def test_tiled_render_equals_untiled(scene):
     assert tiled.shape == untiled.shape == (8, 8, 3)
     np.testing.assert_allclose(tiled, untiled, rtol=1e-6, atol=1e-7)
     assert np.ptp(untiled) > 0.1  # an image with something in it
+
+
+def test_tile_sizes_round_up_to_whole_vectors(scene):
+    from diffhall.render import LANES, tile_pixels
+
+    assert LANES == 16
+    assert tile_pixels(64, 24) == 32 and tile_pixels(64, 48) == 48
+    assert tile_pixels(9, 4096) == 16 and tile_pixels(64, 1) == 16
+    # a pixel's value does not depend on where in its tile it falls: without the
+    # rounding, tiles of 24 differed by ~1e-5 with 512-bit vectors
+    untiled = np.asarray(dh.render(scene))
+    for tile_size in (1, 24, 40):
+        np.testing.assert_allclose(dh.render(scene, tile_size=tile_size), untiled,
+                                   rtol=1e-6, atol=1e-7)
 
 
 def test_tiled_derivatives_equal_untiled(scene):

@@ -1,0 +1,81 @@
+"""The XLA options diffhall compiles its entry points with (:data:`COMPILER_OPTIONS`).
+
+XLA on the CPU vectorises loops 256 bits wide by default, also on CPUs with AVX-512
+(a default chosen for older chips, which slow their clocks on 512-bit
+instructions). The tracer is arithmetic on arrays of rays, and on this project's
+AVX-512 machine 512-bit vectors make the gradient and the Jacobian faster and the
+forward render no slower (README, Performance).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+
+
+def _cpu_has_avx512() -> bool:
+    """Whether this machine's CPU reports AVX-512 (Linux; False where it cannot tell)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "avx512f" in line.split()
+    except OSError:
+        pass
+    return False
+
+
+def _options() -> dict:
+    # a vector width chosen in XLA_FLAGS is the user's: left as it is
+    if "xla_cpu_prefer_vector_width" in os.environ.get("XLA_FLAGS", ""):
+        return {}
+    return {"xla_cpu_prefer_vector_width": 512} if _cpu_has_avx512() else {}
+
+
+COMPILER_OPTIONS: dict = _options()
+"""Options for ``jax.jit(..., compiler_options=...)``: 512-bit vectors on a CPU with
+AVX-512, else none. diffhall's entry points (``render``, ``render_terms``,
+``loss_and_grad``, ``derivative_images``, the fits) compile with them when called
+outside a ``jax.jit``. JAX takes compiler options from the outermost jit only: a
+jitted function of yours that calls them compiles with its own, so pass these to it
+(``jax.jit(f, compiler_options=diffhall.COMPILER_OPTIONS)``) for the same speed."""
+
+
+class _Jitted:
+    """A function jitted twice: with :data:`COMPILER_OPTIONS` for calls at the top
+    level, without them for calls inside another trace (a jit, scan or
+    linearisation), where JAX refuses compiler options."""
+
+    def __init__(self, fun, kwargs: dict):
+        functools.update_wrapper(self, fun)
+        self._plain = jax.jit(fun, **kwargs)
+        self._tuned = jax.jit(fun, compiler_options=COMPILER_OPTIONS, **kwargs) \
+            if COMPILER_OPTIONS else None
+
+    def __call__(self, *args, **kwargs):
+        if self._tuned is not None:
+            try:
+                return self._tuned(*args, **kwargs)
+            except ValueError as e:
+                # raised while staging, before anything is recorded in the outer trace
+                if "top-level" not in str(e):
+                    raise
+        return self._plain(*args, **kwargs)
+
+    def _cache_size(self) -> int:
+        """Compilations so far, both ways."""
+        tuned = self._tuned._cache_size() if self._tuned is not None else 0
+        return self._plain._cache_size() + tuned
+
+
+def jit(fun=None, **kwargs):
+    """``jax.jit`` with :data:`COMPILER_OPTIONS` at the top level (see :class:`_Jitted`);
+    usable as ``functools.partial(jit, static_argnames=...)``."""
+    if fun is None:
+        return functools.partial(jit, **kwargs)
+    return _Jitted(fun, kwargs)
+
+
+__all__ = ["COMPILER_OPTIONS", "jit"]
