@@ -13,8 +13,8 @@ compilation (``compile_cpu_s``: the CPU time it took, less sensitive to other lo
 on the machine; for the fit, the whole first fit). ``times_s`` are wall-clock
 times of the compiled function after one warm-up call; ``median_s`` is their median.
 
-``python -m benchmarks.cases interleaved SIZE`` instead times forward, gradient and
-jacobian side by side in one process (:func:`run_interleaved`).
+``python -m benchmarks.cases interleaved SIZE`` instead times forward, gradient,
+gradient_shading and jacobian side by side in one process (:func:`run_interleaved`).
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ FIT_START = {"materials.diffuse.k_dr": 0.6, "materials.plastic.k_sr": 0.2,
              "materials.mirror.k_sr": 0.7}
 """The 3-parameter Levenberg–Marquardt fit: true values (those of bench.toml) and start."""
 
-CASES = ("forward", "gradient", "gradient_jax", "jacobian", "jacobian_jax", "fit")
+CASES = ("forward", "gradient", "gradient_shading", "gradient_jax", "jacobian", "jacobian_jax",
+         "fit")
 
 
 def _status_kb(field: str) -> int:
@@ -105,6 +106,13 @@ def _materials(scene):
     return scene.materials
 
 
+def _shading_materials(scene):
+    """The material fields that only shade (all but eta and the checker's cell size):
+    no ray moves when they change."""
+    m = scene.materials
+    return m.k_dr, m.k_sr, m.k_st, m.n, m.n_t, m.F_dr, m.F_sr, m.F_st, m.T
+
+
 def flat_params(scene):
     import jax.numpy as jnp
 
@@ -122,11 +130,15 @@ def case_function(case: str, scene, jit):
 
     if case == "forward":
         return jit(lambda s: dh.render(s)), (scene,)
-    if case in ("gradient", "gradient_jax"):
+    if case in ("gradient", "gradient_shading", "gradient_jax"):
         target = dh.render(scene.set("materials.diffuse.k_dr", 0.7))
         if case == "gradient":
             # the MSE and its gradient with respect to the materials, tile by tile
             return jit(lambda s: dh.loss_and_grad(s, target, wrt=_materials)), (scene,)
+        if case == "gradient_shading":
+            # the same with respect to the fields that only shade: no reverse pass
+            # through the rays' geometry
+            return jit(lambda s: dh.loss_and_grad(s, target, wrt=_shading_materials)), (scene,)
 
         # the same gradient, as jax.grad of the loss of dh.render
         def loss(materials):
@@ -207,15 +219,16 @@ def run_case(case: str, size: int, repeats: int, scene_path: Path,
     return out
 
 
-INTERLEAVED = ("forward", "gradient", "jacobian")
+INTERLEAVED = ("forward", "gradient", "gradient_shading", "jacobian")
 """The cases :func:`run_interleaved` times side by side."""
 
 
 def run_interleaved(size: int, repeats: int, scene_path: Path) -> dict:
-    """forward, gradient (``dh.loss_and_grad``) and jacobian (``dh.derivative_images``),
-    compiled in one process and timed round-robin: each round runs each case once, so
-    the ratios to the forward compare runs made seconds apart, under the same load.
-    ``ratio_median``: the median over rounds of each round's time / its forward's."""
+    """forward, gradient and gradient_shading (``dh.loss_and_grad``) and jacobian
+    (``dh.derivative_images``), compiled in one process and timed round-robin: each
+    round runs each case once, so the ratios to the forward compare runs made seconds
+    apart, under the same load. ``ratio_median``: the median over rounds of each
+    round's time / its forward's."""
     import jax
 
     import diffhall as dh

@@ -2,8 +2,9 @@
 
 Every case (forward render, reverse-mode MSE gradient with respect to the
 materials — by ``dh.loss_and_grad`` ("gradient") and by ``jax.grad`` of the loss of
-``dh.render`` ("gradient_jax") — forward-mode Jacobian for 12 scalar parameters — by
-``dh.derivative_images`` ("jacobian") and by ``jax.jacfwd`` of ``dh.render``
+``dh.render`` ("gradient_jax"); by ``dh.loss_and_grad`` with respect to the material
+fields that only shade ("gradient_shading") — forward-mode Jacobian for 12 scalar
+parameters — by ``dh.derivative_images`` ("jacobian") and by ``jax.jacfwd`` of ``dh.render``
 ("jacobian_jax") — a 3-parameter Levenberg–Marquardt fit) runs on
 ``data/scenes/bench.toml`` in a fresh process (``benchmarks/cases.py``), so its peak
 memory is its own. Prints a table and writes everything to JSON (``--out``).
@@ -19,10 +20,11 @@ What each figure counts:
   path segments + 3 emitter rays) at max_depth 4;
 - peak = peak resident memory of the process while the timed runs ran (VmHWM reset
   just before them); temp = peak - resident memory before them;
-- interleaved (``--interleaved-repeats``, 0 to skip): forward, gradient and jacobian
-  compiled in one process per size and timed round-robin, each round's ratios to its
-  own forward run, and their medians. Separate processes run minutes apart, and on
-  a shared machine their speed drifts; these ratios compare runs seconds apart.
+- interleaved (``--interleaved-repeats``, 0 to skip): forward, gradient,
+  gradient_shading and jacobian compiled in one process per size and timed
+  round-robin, each round's ratios to its own forward run, and their medians.
+  Separate processes run minutes apart, and on a shared machine their speed drifts;
+  these ratios compare runs seconds apart.
 """
 
 from __future__ import annotations
@@ -182,7 +184,7 @@ def summarise(report: dict) -> dict:
               get("jacobian_jax", size, "over_forward"), TARGETS["jacobian_over_forward"])
     for r in report.get("interleaved", []):
         if "error" not in r:
-            for case in (c for c in r["ratio_median"] if c != "forward"):
+            for case in (c for c in r["ratio_median"] if f"{c}_over_forward" in TARGETS):
                 check(f"{case} / forward, interleaved ({r['size']}²)", r["ratio_median"][case],
                       TARGETS[f"{case}_over_forward"])
     compile_size = 256 if get("forward", 256, "compile_s") is not None else min(

@@ -38,26 +38,14 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from . import compiler
 from .render import DEFAULT_TILE_SIZE, render
-from .scene import Scene, SceneError, _locate
+from .scene import Scene, SceneError, _locate, moves_rays
 from .stored import forward_only
-
-
-def _moves_rays(scene: Scene) -> Scene:
-    """The scene's structure with leaves True where a parameter can move a ray (change
-    an origin or a direction down the tree): cameras, spheres, planes and the indices of
-    refraction. The rest (coefficients, exponents, colours, lights, transmittances)
-    only shade: the rays do not depend on them."""
-    spec = jax.tree.map(lambda _: False, scene)
-    return eqx.tree_at(
-        lambda s: (s.cameras, s.spheres, s.planes, s.materials.eta, s.medium.eta), spec,
-        replace_fn=lambda x: jax.tree.map(lambda _: True, x))
 
 
 def _leaf_of(scene: Scene, path: str) -> int:
@@ -135,7 +123,7 @@ def _images(scene: Scene, paths: Sequence[str], directions: Sequence[Array],
             camera: str | int | None, tile_size: int) -> list[Array]:
     """The derivative images (K_i, H, W, C) along each path's directions (K_i, *p.shape)."""
     leaves = jax.tree.leaves(scene)
-    moves = jax.tree.leaves(_moves_rays(scene))  # per leaf: its group (moves rays or not)
+    moves = jax.tree.leaves(moves_rays(scene))  # per leaf: its group (moves rays or not)
     zero = jax.tree.map(jnp.zeros_like, scene)
     leaf_of = [_leaf_of(scene, p) for p in paths]
     touched = {i: [] for i in sorted(set(leaf_of))}  # per leaf: (first row, tangents)

@@ -24,7 +24,7 @@ from jaxtyping import Array, ArrayLike, Float
 from . import compiler
 from .camera import primary_directions
 from .render import DEFAULT_TILE_SIZE, _tile_points, tile_pixels
-from .scene import Scene, SceneError
+from .scene import Scene, SceneError, moves_rays
 from .trace import trace_image_vjp
 from .vec import Vec3
 
@@ -39,6 +39,19 @@ def _whole_scene(scene: Scene) -> Scene:
     return scene
 
 
+def _moves_rays_in(scene: Scene, wrt: Callable) -> bool:
+    """Whether the part ``wrt(scene)`` holds a leaf that can move rays
+    (:func:`diffhall.scene.moves_rays`), found by applying ``wrt`` to the scene with
+    each leaf replaced by its index (True when that cannot tell)."""
+    leaves, treedef = jax.tree.flatten(scene)
+    try:
+        picked = jax.tree.leaves(wrt(jax.tree.unflatten(treedef, list(range(len(leaves))))))
+    except Exception:  # a wrt that does more than pick parts of the scene
+        return True
+    moves = jax.tree.leaves(moves_rays(scene))
+    return not all(type(i) is int for i in picked) or any(moves[i] for i in picked)
+
+
 @functools.partial(compiler.jit, static_argnames=("pixel_loss", "wrt", "camera", "tile_size"))
 def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Callable,
                    camera: int, tile_size: int) -> tuple[Array, Any]:
@@ -48,6 +61,8 @@ def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Calla
     n_tiles = -(-n_pixels // tile_size)
     spp = scene.spp
     part = wrt(scene)
+    # rays that do not depend on part: their cotangents are left out (see trace_image_vjp)
+    geometry = _moves_rays_in(scene, wrt)
 
     def build(p):
         return p if wrt is _whole_scene else eqx.tree_at(wrt, scene, p)
@@ -65,7 +80,7 @@ def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Calla
             return Vec3(*(jnp.broadcast_to(a, d.x.shape) for a in Vec3.of(c.eye))), d
 
         (o, d), rays_pullback = jax.vjp(rays, part)
-        image, trace_pullback = trace_image_vjp(build, part, o, d)
+        image, trace_pullback = trace_image_vjp(build, part, o, d, geometry)
         pixel = tile * tile_size + jnp.arange(tile_size)
         weight = jnp.where(pixel < n_pixels, 1.0 / n_pixels, 0.0).astype(target.dtype)
         tile_target = jax.lax.dynamic_slice_in_dim(flat_target, tile * tile_size, tile_size)
@@ -84,7 +99,8 @@ def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Calla
         value, loss_pullback = jax.vjp(tile_loss, image)
         (ct_image,) = loss_pullback(jnp.ones_like(value))
         ct_part, ct_o, ct_d = trace_pullback(ct_image)
-        (ct_rays,) = rays_pullback((ct_o, ct_d))
+        (ct_rays,) = (rays_pullback((ct_o, ct_d)) if geometry
+                      else (jax.tree.map(jnp.zeros_like, part),))
         grad = jax.tree.map(lambda a, b, c: a + b + c, grad, ct_part, ct_rays)
         return (loss + value, grad), None
 
@@ -110,8 +126,11 @@ def loss_and_grad(
     is ``jnp.mean((render(scene) - target) ** 2)``). ``wrt(scene)`` picks the part of
     the scene to differentiate (default: the whole scene), e.g.
     ``lambda s: s.materials``; the gradient has that part's structure, as
-    ``jax.grad`` of the same loss would give it (equal to rounding). ``pixel_loss``
-    and ``wrt`` are static: pass the same function objects to reuse a compilation.
+    ``jax.grad`` of the same loss would give it (equal to rounding). A part that only
+    shades (no camera, sphere, plane or index of refraction in it: the rays do not
+    depend on it) is differentiated without the reverse pass through the rays'
+    geometry, a quarter faster. ``pixel_loss`` and ``wrt`` are static: pass the same
+    function objects to reuse a compilation.
     Raises ``SceneError`` for a target of the wrong shape and ``ValueError`` for a
     ``pixel_loss`` that does not return one loss per pixel.
     """

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -220,6 +221,17 @@ _STATIC_WHERE = {
     "plane.point": lambda s: s.planes.point,
     "plane.normal": lambda s: s.planes.normal,
 }
+
+
+def moves_rays(scene: Scene) -> Scene:
+    """The scene's structure with leaves True where a parameter can move a ray (change
+    an origin or a direction down the tree): cameras, spheres, planes and the indices of
+    refraction. The rest (coefficients, exponents, colours, lights, transmittances)
+    only shade: the rays do not depend on them."""
+    spec = jax.tree.map(lambda _: False, scene)
+    return eqx.tree_at(
+        lambda s: (s.cameras, s.spheres, s.planes, s.materials.eta, s.medium.eta), spec,
+        replace_fn=lambda x: jax.tree.map(lambda _: True, x))
 
 
 def _camera_where(i: int, field: str):

@@ -556,13 +556,18 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     return dict(zip((*TERMS, "background"), terms))
 
 
-def trace_image_vjp(build, part, o: Vec3, d: Vec3):
+def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
     """The image along rays (o, d) of the scene ``build(part)``, and its VJP, with
     the reverse pass over the tree written out by hand.
 
     Returns ``(image, vjp)``: ``image`` a colour (C arrays (N,)), as
     ``trace_rays(build(part), o, d, split=False)["image"]``; ``vjp(ct)`` maps a
     cotangent colour of the image to ``(ct_part, ct_o, ct_d)``.
+
+    ``geometry=False`` says that no leaf of ``part`` moves a ray (``moves_rays``) and
+    that (o, d) do not depend on it: the rays down the tree are then constants, and
+    the reverse pass leaves out their cotangents (the geometry's reverse pass, a
+    quarter of the gradient's time on the bench scene); ``ct_o`` and ``ct_d`` are 0.
 
     The same derivative as ``jax.vjp`` of :func:`trace_rays`, computed differently:
     the forward scan keeps each node's record (17 values per ray) and its shadow
@@ -608,10 +613,17 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
         scene = build(p)
         return scene.replace(materials=jax.lax.stop_gradient(scene.materials))
 
+    # the records' fields the reverse pass differentiates (without the rays' origins and
+    # directions where those are constants)
+    fields = [k for k in root if geometry or k not in ("o", "d")]
+
+    def differentiated(record: dict) -> dict:
+        return {k: record[k] for k in fields}
+
     def vjp(ct_image: tuple):
         ct_image = tuple(jnp.broadcast_to(c, shape).astype(dtype) for c in ct_image)
         ct_own = [ct_image] * len(_OWN_TERMS)
-        ct_records = jax.tree.map(jnp.zeros_like, records)
+        ct_records = jax.tree.map(jnp.zeros_like, differentiated(records))
         ct_part = jax.tree.map(jnp.zeros_like, part)
 
         def back(carry, xs):
@@ -621,11 +633,12 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
             # the shadow rays' crossings are kept from the forward scan: they have no
             # derivative, and with 2 lights they are two thirds of a node's ray tests
             def node(p, r, probes):
-                own, children, _, index = _node(frozen(p), r, xs["kind"], xs["counts"], probes,
-                                                reverse=True)
-                return (own, children), index
+                own, children, _, index = _node(frozen(p), {**xs["r"], **r}, xs["kind"],
+                                                xs["counts"], probes, reverse=True)
+                return (own, tuple(map(differentiated, children))), index
 
-            _, pullback, index = jax.vjp(node, part, xs["r"], probes, has_aux=True)
+            _, pullback, index = jax.vjp(node, part, differentiated(xs["r"]), probes,
+                                         has_aux=True)
             ct_p, ct_r, ct_probes = pullback((ct_own, ct_children))
             ct_records = jax.tree.map(
                 lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, xs["source"], 0),
@@ -635,14 +648,17 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3):
                 ct_probes, index)
 
         # the last node is a leaf: its children's cotangents are 0
-        ct_leaf = jax.tree.map(jnp.zeros_like, root)
+        ct_leaf = jax.tree.map(jnp.zeros_like, differentiated(root))
         before = np.concatenate([schedule["slots"][:1], schedule["slots"][:-1]])
         back_xs = dict(r=used, counts=counts, kind=xs["kind"], before=jnp.asarray(before),
                        source=jnp.asarray(source))
         (ct_records, _, ct_part), (ct_probes, index) = jax.lax.scan(
             back, (ct_records, (ct_leaf, ct_leaf), ct_part), back_xs, reverse=True)
         (ct_materials,) = table_pullback(probe_sums(ct_probes, index, len(table["k_dr"])))
+        ct_part = jax.tree.map(jnp.add, ct_part, ct_materials)
+        if not geometry:
+            return ct_part, jax.tree.map(jnp.zeros_like, o), jax.tree.map(jnp.zeros_like, d)
         ct_root = _get(ct_records, jnp.asarray(0))
-        return jax.tree.map(jnp.add, ct_part, ct_materials), ct_root["o"], ct_root["d"]
+        return ct_part, ct_root["o"], ct_root["d"]
 
     return image, vjp

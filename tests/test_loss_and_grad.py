@@ -4,7 +4,8 @@ The two compute the same derivative by different routes (a hand-written reverse 
 over the tree, tile by tile, against JAX's transpose of the whole render), so in
 float64 they agree to rounding: every leaf of the scene, several tiles with padding,
 several samples per pixel, a pixel loss other than the squared error, a part of the
-scene picked by ``wrt``, a scene with nothing to hit.
+scene picked by ``wrt`` (one that moves rays and one that only shades, whose reverse
+pass leaves the ray geometry out), a scene with nothing to hit.
 """
 
 from __future__ import annotations
@@ -87,6 +88,30 @@ def test_wrt_and_a_robust_pixel_loss():
         assert isinstance(grad, dh.Materials)
         np.testing.assert_allclose(float(loss), float(want_loss), rtol=RTOL)
         _assert_same(grad, want_grad)
+
+
+def shading(scene):
+    """Parameters that only shade: no ray moves when they change."""
+    m = scene.materials
+    return m.k_dr, m.k_sr, m.k_st, m.n, m.F_dr, m.F_st, m.T, scene.lights, scene.medium.T
+
+
+def test_a_shading_only_wrt_leaves_the_ray_geometry_out():
+    from diffhall.gradient import _moves_rays_in, _whole_scene
+
+    with jax.enable_x64(True), jax.debug_nans(True):
+        scene = gradient_scene()
+        # the reverse pass leaves out the rays' cotangents for this part, not for others
+        assert not _moves_rays_in(scene, shading)
+        for moving in (_whole_scene, materials, lambda s: s.spheres, lambda s: s.cameras,
+                       lambda s: (s.lights, s.medium.eta), lambda s: jnp.zeros(3)):
+            assert _moves_rays_in(scene, moving)
+        target = _target(scene)
+        loss, grad = dh.loss_and_grad(scene, target, wrt=shading, tile_size=48)
+        want_loss, want_grad = _reference(scene, target, dh.squared_error, shading)
+        np.testing.assert_allclose(float(loss), float(want_loss), rtol=RTOL)
+        _assert_same(grad, want_grad)
+        assert float(jnp.max(jnp.abs(grad[-2].position))) > 1e-8  # the lights' too
 
 
 def test_float32_default_is_finite_and_close():
