@@ -114,7 +114,8 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
             keep(r)
     interleaved = []
     for size in sizes if interleaved_repeats else ():
-        print(f"  running forward, gradient and jacobian interleaved at {size}x{size} ...",
+        print(f"  running forward, gradient, gradient_shading and jacobian interleaved at "
+              f"{size}x{size} ...",
               file=sys.stderr, flush=True)
         interleaved.append(_subprocess_json(
             ["benchmarks.cases", "interleaved", str(size), "--repeats",
@@ -289,8 +290,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="also run forward and gradient compiled with XLA:CPU's legacy "
                         "fusion emitters at this size (0: don't)")
     p.add_argument("--interleaved-repeats", type=int, default=9,
-                   help="rounds of forward, gradient and jacobian timed side by side in "
-                        "one process per size (0: don't)")
+                   help="rounds of forward, gradient, gradient_shading and jacobian timed "
+                        "side by side in one process per size (0: don't)")
     p.add_argument("--timeout", type=float, default=1800, help="seconds per case")
     a = p.parse_args(argv)
     sizes = [int(s) for s in a.sizes.split(",") if s]
