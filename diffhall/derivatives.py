@@ -44,14 +44,13 @@ from jaxtyping import Array, ArrayLike, Float
 
 from . import compiler
 from .render import DEFAULT_TILE_SIZE, render
-from .scene import Scene, SceneError, _locate, moves_rays
+from .scene import Scene, SceneError, _locate, leaf_indices, moves_rays
 from .stored import forward_only
 
 
 def _leaf_of(scene: Scene, path: str) -> int:
     """The index, in ``jax.tree.leaves(scene)``, of the array that holds ``path``."""
-    leaves, treedef = jax.tree.flatten(scene)
-    return _locate(scene, path)[0](jax.tree.unflatten(treedef, list(range(len(leaves)))))
+    return _locate(scene, path)[0](leaf_indices(scene))
 
 
 @functools.partial(compiler.jit, static_argnames=("shading_leaves", "moving_leaves",

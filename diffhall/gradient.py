@@ -24,7 +24,7 @@ from jaxtyping import Array, ArrayLike, Float
 from . import compiler
 from .camera import primary_directions
 from .render import DEFAULT_TILE_SIZE, _tile_points, tile_pixels
-from .scene import Scene, SceneError, moves_rays
+from .scene import Scene, SceneError, leaf_indices, moves_rays
 from .trace import trace_image_vjp
 from .vec import Vec3
 
@@ -43,9 +43,8 @@ def _moves_rays_in(scene: Scene, wrt: Callable) -> bool:
     """Whether the part ``wrt(scene)`` holds a leaf that can move rays
     (:func:`diffhall.scene.moves_rays`), found by applying ``wrt`` to the scene with
     each leaf replaced by its index (True when that cannot tell)."""
-    leaves, treedef = jax.tree.flatten(scene)
     try:
-        picked = jax.tree.leaves(wrt(jax.tree.unflatten(treedef, list(range(len(leaves))))))
+        picked = jax.tree.leaves(wrt(leaf_indices(scene)))
     except Exception:  # a wrt that does more than pick parts of the scene
         return True
     moves = jax.tree.leaves(moves_rays(scene))

@@ -223,6 +223,14 @@ _STATIC_WHERE = {
 }
 
 
+def leaf_indices(scene: Scene) -> Scene:
+    """The scene's structure with each leaf replaced by its index in
+    ``jax.tree.leaves(scene)``: a function that picks parts of a scene, applied to it,
+    says which leaves it picks."""
+    leaves, treedef = jax.tree.flatten(scene)
+    return jax.tree.unflatten(treedef, list(range(len(leaves))))
+
+
 def moves_rays(scene: Scene) -> Scene:
     """The scene's structure with leaves True where a parameter can move a ray (change
     an origin or a direction down the tree): cameras, spheres, planes and the indices of
