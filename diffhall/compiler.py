@@ -5,6 +5,13 @@ XLA on the CPU vectorises loops 256 bits wide by default, also on CPUs with AVX-
 instructions). The tracer is arithmetic on arrays of rays, and on this project's
 AVX-512 machine 512-bit vectors make the gradient and the Jacobian faster and the
 forward render no slower (README, Performance).
+
+XLA also copies a loop's carried buffers where its default analysis cannot prove
+that a value is dead before it is overwritten; the tracer's scans carry a stack of
+ray records (and, in reverse mode, of their cotangents) written in place every
+step. Copy insertion with region analysis proves more of those writes safe: the
+forward render, the gradient and the Jacobian ran 8-18 % faster on the bench scene,
+with bit-identical results (README, Performance).
 """
 
 from __future__ import annotations
@@ -28,15 +35,20 @@ def _cpu_has_avx512() -> bool:
 
 
 def _options() -> dict:
-    # a vector width chosen in XLA_FLAGS is the user's: left as it is
-    if "xla_cpu_prefer_vector_width" in os.environ.get("XLA_FLAGS", ""):
-        return {}
-    return {"xla_cpu_prefer_vector_width": 512} if _cpu_has_avx512() else {}
+    # an option set in XLA_FLAGS is the user's: left as it is
+    flags = os.environ.get("XLA_FLAGS", "")
+    options = {}
+    if "xla_cpu_prefer_vector_width" not in flags and _cpu_has_avx512():
+        options["xla_cpu_prefer_vector_width"] = 512
+    if "xla_cpu_copy_insertion_use_region_analysis" not in flags:
+        options["xla_cpu_copy_insertion_use_region_analysis"] = True
+    return options
 
 
 COMPILER_OPTIONS: dict = _options()
-"""Options for ``jax.jit(..., compiler_options=...)``: 512-bit vectors on a CPU with
-AVX-512, else none. diffhall's entry points (``render``, ``render_terms``,
+"""Options for ``jax.jit(..., compiler_options=...)``: copy insertion with region
+analysis, and 512-bit vectors on a CPU with AVX-512 (either left out where
+``XLA_FLAGS`` sets it). diffhall's entry points (``render``, ``render_terms``,
 ``loss_and_grad``, ``derivative_images``, the fits) compile with them when called
 outside a ``jax.jit``. JAX takes compiler options from the outermost jit only: a
 jitted function of yours that calls them compiles with its own, so pass these to it

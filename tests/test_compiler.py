@@ -5,10 +5,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import small_scene
 
+import diffhall as dh
 from diffhall import compiler
 
 OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+REGION = {"xla_cpu_copy_insertion_use_region_analysis": True}
+
+
+def _materials(s):
+    return s.materials
 
 
 @pytest.fixture
@@ -21,12 +28,29 @@ def tuned(monkeypatch):
 def test_options_follow_the_cpu_and_leave_xla_flags_alone(monkeypatch):
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     monkeypatch.setattr(compiler, "_cpu_has_avx512", lambda: True)
-    assert compiler._options() == OPTIONS
+    assert compiler._options() == {**OPTIONS, **REGION}
     monkeypatch.setattr(compiler, "_cpu_has_avx512", lambda: False)
-    assert compiler._options() == {}
+    assert compiler._options() == REGION
     monkeypatch.setattr(compiler, "_cpu_has_avx512", lambda: True)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=256")
-    assert compiler._options() == {}
+    assert compiler._options() == REGION
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_copy_insertion_use_region_analysis=false")
+    assert compiler._options() == OPTIONS
+
+
+def test_the_options_change_no_value_of_the_render_or_its_gradient():
+    # copy insertion decides where buffers are copied, not what is computed: the same
+    # numbers, to the bit (the vector width, by contrast, changes roundings)
+    scene = small_scene(24, 16)
+    target = dh.render(scene.set("materials.red.k_dr", 0.5))
+    outputs = []
+    for options in ({}, REGION):
+        render = jax.jit(dh.render, compiler_options=options)
+        loss_and_grad = jax.jit(lambda s: dh.loss_and_grad(s, target, wrt=_materials),
+                                compiler_options=options)
+        outputs.append(jax.tree.leaves((render(scene), loss_and_grad(scene))))
+    for plain, tuned in zip(*outputs):
+        np.testing.assert_array_equal(plain, tuned)
 
 
 def test_top_level_calls_compile_with_the_options_nested_calls_without(tuned):
