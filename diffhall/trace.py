@@ -3,7 +3,8 @@
 The tree is full and its shape static; its nodes are traced depth-first, each step
 of the scan tracing one node for every ray of the batch, the rays still to trace
 kept on a small stack (see :func:`_tree_schedule`). A ray that is not spawned (a
-miss above it, total internal reflection) is traced anyway and weighted 0. Colours
+miss above it, total internal reflection) is traced anyway and weighted 0, unless no
+ray of the batch at that node is: then the node is skipped (:func:`_any_exists`). Colours
 are accumulated top-down, each ray carrying its weight in the pixel (see
 :func:`trace_rays`), so no level's hits need to be kept for a bottom-up pass.
 
@@ -375,16 +376,19 @@ def spawn(s: Surface) -> tuple[Vec3, Vec3, Vec3, Vec3, Array]:
 # ------------------------------------------------------------------------ the tree
 
 
-def _child_records(s: Surface, beta: tuple) -> tuple[dict, dict]:
-    """What a ray hands to its reflected and its transmitted child: the child's ray and
+def _child_records(s: Surface, beta: tuple, exists: Array) -> tuple[dict, dict]:
+    """What a ray hands to its reflected and its transmitted child: the child's ray,
     the parent's side of its "from surfaces" term, ``beta`` being the parent's weight
-    in the pixel (0 where the parent missed: it spawns nothing)."""
-    o_r, d_r, o_t, d_t, exists = spawn(s)
+    in the pixel (0 where the parent missed: it spawns nothing), and whether the child
+    exists (``exists``: whether the parent does; it must have hit a surface, and a
+    transmitted child needs refraction, not TIR)."""
+    o_r, d_r, o_t, d_t, refracts = spawn(s)
     beta = _where(s.hit, beta, 0.0)
+    spawns = jnp.where(s.hit, exists, 0.0)
     reflected = dict(o=o_r, d=d_r, beta=beta, k=s.k_sr, F=s.F_sr, T=s.T_near,
-                     exists=jnp.ones_like(s.k_sr))
+                     exists=spawns)
     transmitted = dict(o=o_t, d=d_t, beta=beta, k=s.k_st, F=s.F_st, T=s.T_far,
-                       exists=exists.astype(s.k_st.dtype))
+                       exists=jnp.where(refracts, spawns, 0.0))
     return reflected, transmitted
 
 
@@ -469,7 +473,29 @@ def _node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = None,
     own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in scene.background)
     own = [tuple(b * x for b, x in zip(beta, own[k])) for k in _OWN_TERMS]
     own = computed_once(own, s.t, tangents=reverse)
-    return own, _child_records(s, beta), counts, s.index
+    return own, _child_records(s, beta, r["exists"]), counts, s.index
+
+
+def _any_exists(r: dict) -> Array:
+    """Whether any ray of record ``r`` exists (see :func:`_child_records`).
+
+    Where none does, the scans skip the node (a ``lax.cond``): its rays and every ray
+    below them have weight 0 with derivative 0 (the parent's miss masks its weight and
+    its coefficients, TIR masks a transmitted ray's), so their colours and every
+    cotangent they pass on are exactly 0. On the bench scene a third of the batches
+    (tiles) of nodes at depth 1 to 3 are below misses only: skipped, in the forward
+    render and in both modes of differentiation."""
+    return jnp.any(r["exists"] > 0.5)
+
+
+def _without_children(records: dict, slots: Array) -> dict:
+    """The stack with the children at ``slots`` marked as not existing (their other
+    fields are left as they are: nothing reads them), for a node that is skipped
+    (:func:`_any_exists`)."""
+    put = jax.lax.dynamic_update_index_in_dim
+    none = jnp.zeros_like(records["exists"][0])
+    return {**records, "exists": put(put(records["exists"], none, slots[0], 0), none,
+                                      slots[1], 0)}
 
 
 def _broadcast_rays(o: Vec3, d: Vec3) -> tuple[Vec3, Vec3]:
@@ -531,7 +557,7 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     # the hundreds of values its shading makes.
     node = jax.checkpoint(lambda r, kind: _node(scene, r, kind)[:2], prevent_cse=False)
 
-    def step(carry, xs):
+    def traced(carry, xs):
         # r, the record of this step's node, was read at the end of the step before:
         # reading it here, ahead of this step's writes, makes XLA copy every buffer
         records, r, terms = carry
@@ -545,7 +571,15 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
         else:
             terms = (tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(terms[0])),)
         records = _put(records, reflected, transmitted, xs["slots"])
-        return (records, _get(records, xs["next"]), terms), None
+        return records, _get(records, xs["next"]), terms
+
+    def skipped(carry, xs):
+        records, _, terms = carry
+        records = _without_children(records, xs["slots"])
+        return records, _get(records, xs["next"]), terms
+
+    def step(carry, xs):
+        return jax.lax.cond(_any_exists(carry[1]), traced, skipped, carry, xs), None
 
     xs = {k: jnp.asarray(v, dtype=dtype if k == "to_term" else None)
           for k, v in schedule.items()}
@@ -574,7 +608,8 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
     rays' crossing counts; the reverse scan visits the nodes backwards, takes its
     node's children's cotangents from a stack of cotangent records that mirrors the
     forward one and writes the node's own cotangent where its record was read from.
-    Each node's VJP (``jax.vjp``) recomputes its shading, but not its shadow rays.
+    Each node's VJP (``jax.vjp``) recomputes its shading, but not its shadow rays;
+    a node none of whose rays exists is skipped both ways (:func:`_any_exists`).
     Transposing the forward scan instead reads every stack slot into a full zero
     buffer and adds it, and copies the stack per node.
     """
@@ -590,12 +625,23 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
     records = _empty_stack(root, scene.depth)
     xs = {k: jnp.asarray(v) for k, v in schedule.items() if k != "to_term"}
 
-    def step(carry, xs):
+    def traced(carry, xs):
         records, r, image = carry
         own, (reflected, transmitted), counts, _ = _node(scene, r, xs["kind"])
         image = tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(image))
         records = _put(records, reflected, transmitted, xs["slots"])
-        return (records, _get(records, xs["next"]), image), (r, counts)
+        return (records, _get(records, xs["next"]), image), counts
+
+    def skipped(carry, xs):
+        records, r, image = carry
+        records = _without_children(records, xs["slots"])
+        counts = jax.eval_shape(lambda r: _node(scene, r, xs["kind"])[2], r)
+        return ((records, _get(records, xs["next"]), image),
+                jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), counts))
+
+    def step(carry, xs):
+        carry_out, counts = jax.lax.cond(_any_exists(carry[1]), traced, skipped, carry, xs)
+        return carry_out, (carry[1], counts)
 
     zero = jnp.zeros(shape, dtype)
     (_, _, image), (used, counts) = jax.lax.scan(step, (records, root, (zero,) * C), xs)
@@ -626,7 +672,7 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
         ct_records = jax.tree.map(jnp.zeros_like, differentiated(records))
         ct_part = jax.tree.map(jnp.zeros_like, part)
 
-        def back(carry, xs):
+        def traced(carry, xs):
             # the children's cotangents were read at the end of the step before, after
             # its write: read here, XLA would copy the stack per node
             ct_records, ct_children, ct_part = carry
@@ -646,6 +692,19 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
             ct_children = (_get(ct_records, xs["before"][0]), _get(ct_records, xs["before"][1]))
             return (ct_records, ct_children, jax.tree.map(jnp.add, ct_part, ct_p)), (
                 ct_probes, index)
+
+        def skipped(carry, xs):
+            # no ray of this node exists: every cotangent is 0 (see _any_exists)
+            ct_records, _, ct_part = carry
+            ct_records = jax.tree.map(
+                lambda buf: jax.lax.dynamic_update_index_in_dim(
+                    buf, jnp.zeros_like(buf[0]), xs["source"], 0), ct_records)
+            ct_children = (_get(ct_records, xs["before"][0]), _get(ct_records, xs["before"][1]))
+            return (ct_records, ct_children, ct_part), (
+                jax.tree.map(jnp.zeros_like, probes), jnp.full_like(xs["r"]["exists"], -1.0))
+
+        def back(carry, xs):
+            return jax.lax.cond(_any_exists(xs["r"]), traced, skipped, carry, xs)
 
         # the last node is a leaf: its children's cotangents are 0
         ct_leaf = jax.tree.map(jnp.zeros_like, differentiated(root))
