@@ -38,7 +38,7 @@ def test_options_follow_the_cpu_and_leave_xla_flags_alone(monkeypatch):
     assert compiler._options() == OPTIONS
 
 
-def test_the_options_change_no_value_of_the_render_or_its_gradient():
+def test_region_analysis_changes_no_value_of_the_render_or_its_gradient():
     # copy insertion decides where buffers are copied, not what is computed: the same
     # numbers, to the bit (the vector width, by contrast, changes roundings)
     scene = small_scene(24, 16)
