@@ -590,6 +590,23 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     return dict(zip((*TERMS, "background"), terms))
 
 
+def _tree_children(depth: int) -> np.ndarray:
+    """Per node of :func:`_tree_schedule`'s order, the nodes of its reflected and
+    transmitted children (the number of nodes, a slot of nothing, for a leaf's)."""
+    n_nodes = 2 ** (depth + 1) - 1
+    children = np.full((n_nodes, 2), n_nodes)
+
+    def visit(level: int, q: int) -> int:
+        """Numbers the subtree at node q; returns the node after it."""
+        if level == depth:
+            return q + 1
+        children[q] = (q + 1, visit(level + 1, q + 1))
+        return visit(level + 1, children[q][1])
+
+    visit(0, 0)
+    return children
+
+
 def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
     """The image along rays (o, d) of the scene ``build(part)``, and its VJP, with
     the reverse pass over the tree written out by hand.
@@ -604,14 +621,17 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
     quarter of the gradient's time on the bench scene); ``ct_o`` and ``ct_d`` are 0.
 
     The same derivative as ``jax.vjp`` of :func:`trace_rays`, computed differently:
-    the forward scan keeps each node's record (17 values per ray) and its shadow
-    rays' crossing counts; the reverse scan visits the nodes backwards, takes its
-    node's children's cotangents from a stack of cotangent records that mirrors the
-    forward one and writes the node's own cotangent where its record was read from.
-    Each node's VJP (``jax.vjp``) recomputes its shading, but not its shadow rays;
-    a node none of whose rays exists is skipped both ways (:func:`_any_exists`).
-    Transposing the forward scan instead reads every stack slot into a full zero
-    buffer and adds it, and copies the stack per node.
+    the forward scan writes each node's children's records (17 values per ray) and
+    its shadow rays' crossing counts in slots of their own, one per node (the nodes
+    of :func:`_tree_children`); the reverse scan visits the nodes backwards, reads
+    its node's children's cotangents from their slots of the same layout and writes
+    the node's own cotangent in its slot. Each node's VJP (``jax.vjp``) recomputes
+    its shading, but not its shadow rays; a node none of whose rays exists is skipped
+    both ways (:func:`_any_exists`): its slots keep their zeros. All of it is read
+    and written in place inside the scans' conditionals: kept as the scans' outputs
+    and inputs, with a stack of depth + 2 slots, each node's values were copied once
+    more per field, on the way out and on the way in (the gradient was 20 % slower).
+    Memory, per batch of rays: about 80 values per ray and node on the bench scene.
     """
     scene = build(part)
     o, d = _broadcast_rays(o, d)
@@ -621,33 +641,40 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
             lambda p, o, d: trace_rays(build(p), o, d, split=False)["image"], part, o, d)
         return image, pullback
     schedule = _tree_schedule(scene.depth)
+    children = _tree_children(scene.depth)
+    n_nodes = len(children)
     root = _root(o, d, C)
-    records = _empty_stack(root, scene.depth)
-    xs = {k: jnp.asarray(v) for k, v in schedule.items() if k != "to_term"}
+    put = jax.lax.dynamic_update_index_in_dim
+    # one slot per node and one, never written, for the leaves' children
+    records = jax.tree.map(lambda x: put(jnp.zeros((n_nodes + 1, *x.shape), x.dtype), x, 0, 0),
+                           root)
+    xs = dict(node=jnp.arange(n_nodes), kind=jnp.asarray(schedule["kind"]),
+              children=jnp.asarray(children))
+    counts_like = jax.eval_shape(lambda r: _node(scene, r, xs["kind"][0])[2], root)
+    stored_counts = jax.tree.map(lambda x: jnp.zeros((n_nodes, *x.shape), x.dtype), counts_like)
+
+    def alive(records, q):
+        """Whether any ray of node q exists (its slot's ``exists``, see _any_exists)."""
+        return _any_exists({"exists": jax.lax.dynamic_index_in_dim(records["exists"], q,
+                                                                   keepdims=False)})
 
     def traced(carry, xs):
-        records, r, image = carry
-        own, (reflected, transmitted), counts, _ = _node(scene, r, xs["kind"])
+        records, stored_counts, image = carry
+        own, (reflected, transmitted), counts, _ = _node(scene, _get(records, xs["node"]),
+                                                         xs["kind"])
         image = tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(image))
-        records = _put(records, reflected, transmitted, xs["slots"])
-        return (records, _get(records, xs["next"]), image), counts
-
-    def skipped(carry, xs):
-        records, r, image = carry
-        records = _without_children(records, xs["slots"])
-        counts = jax.eval_shape(lambda r: _node(scene, r, xs["kind"])[2], r)
-        return ((records, _get(records, xs["next"]), image),
-                jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), counts))
+        records = _put(records, reflected, transmitted, xs["children"])
+        stored_counts = jax.tree.map(lambda buf, x: put(buf, x, xs["node"], 0),
+                                     stored_counts, counts)
+        return records, stored_counts, image
 
     def step(carry, xs):
-        carry_out, counts = jax.lax.cond(_any_exists(carry[1]), traced, skipped, carry, xs)
-        return carry_out, (carry[1], counts)
+        return jax.lax.cond(alive(carry[0], xs["node"]), traced, lambda c, xs: c,
+                            carry, xs), None
 
     zero = jnp.zeros(shape, dtype)
-    (_, _, image), (used, counts) = jax.lax.scan(step, (records, root, (zero,) * C), xs)
-    # the slot each node's record was read from (the root's: slot 0, which its
-    # transmitted child overwrites)
-    source = np.concatenate([[0], schedule["next"][:-1]])
+    (records, stored_counts, image), _ = jax.lax.scan(
+        step, (records, stored_counts, (zero,) * C), xs)
 
     # the materials' cotangents are taken per ray through probes and summed per object
     # once, after the reverse scan: summed in each node's VJP, they were a reduction
@@ -669,50 +696,44 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
     def vjp(ct_image: tuple):
         ct_image = tuple(jnp.broadcast_to(c, shape).astype(dtype) for c in ct_image)
         ct_own = [ct_image] * len(_OWN_TERMS)
-        ct_records = jax.tree.map(jnp.zeros_like, differentiated(records))
+        ct_records = jax.tree.map(lambda x: jnp.zeros((n_nodes + 1, *x.shape), x.dtype),
+                                  differentiated(root))
         ct_part = jax.tree.map(jnp.zeros_like, part)
+        # a skipped node's probes keep these: cotangent 0, no object
+        ct_probes = jax.tree.map(lambda x: jnp.zeros((n_nodes, *x.shape), x.dtype), probes)
+        index = jnp.full((n_nodes, *shape), -1.0, dtype)
 
         def traced(carry, xs):
-            # the children's cotangents were read at the end of the step before, after
-            # its write: read here, XLA would copy the stack per node
-            ct_records, ct_children, ct_part = carry
+            ct_records, ct_probes, index, ct_part = carry
+            q = xs["node"]
+            r = _get(records, q)
+            counts = _get(stored_counts, q)
+
             # the shadow rays' crossings are kept from the forward scan: they have no
             # derivative, and with 2 lights they are two thirds of a node's ray tests
-            def node(p, r, probes):
-                own, children, _, index = _node(frozen(p), {**xs["r"], **r}, xs["kind"],
-                                                xs["counts"], probes, reverse=True)
+            def node(p, dr, probes):
+                own, children, _, index = _node(frozen(p), {**r, **dr}, xs["kind"],
+                                                counts, probes, reverse=True)
                 return (own, tuple(map(differentiated, children))), index
 
-            _, pullback, index = jax.vjp(node, part, differentiated(xs["r"]), probes,
-                                         has_aux=True)
-            ct_p, ct_r, ct_probes = pullback((ct_own, ct_children))
-            ct_records = jax.tree.map(
-                lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, xs["source"], 0),
-                ct_records, ct_r)
-            ct_children = (_get(ct_records, xs["before"][0]), _get(ct_records, xs["before"][1]))
-            return (ct_records, ct_children, jax.tree.map(jnp.add, ct_part, ct_p)), (
-                ct_probes, index)
-
-        def skipped(carry, xs):
-            # no ray of this node exists: every cotangent is 0 (see _any_exists)
-            ct_records, _, ct_part = carry
-            ct_records = jax.tree.map(
-                lambda buf: jax.lax.dynamic_update_index_in_dim(
-                    buf, jnp.zeros_like(buf[0]), xs["source"], 0), ct_records)
-            ct_children = (_get(ct_records, xs["before"][0]), _get(ct_records, xs["before"][1]))
-            return (ct_records, ct_children, ct_part), (
-                jax.tree.map(jnp.zeros_like, probes), jnp.full_like(xs["r"]["exists"], -1.0))
+            _, pullback, node_index = jax.vjp(node, part, differentiated(r), probes,
+                                              has_aux=True)
+            ct_children = (_get(ct_records, xs["children"][0]),
+                           _get(ct_records, xs["children"][1]))
+            ct_p, ct_r, ct_node_probes = pullback((ct_own, ct_children))
+            ct_records = jax.tree.map(lambda buf, x: put(buf, x, q, 0), ct_records, ct_r)
+            ct_probes = jax.tree.map(lambda buf, x: put(buf, x, q, 0), ct_probes,
+                                     ct_node_probes)
+            index = put(index, node_index, q, 0)
+            return ct_records, ct_probes, index, jax.tree.map(jnp.add, ct_part, ct_p)
 
         def back(carry, xs):
-            return jax.lax.cond(_any_exists(xs["r"]), traced, skipped, carry, xs)
+            # a skipped node's cotangents are 0 (see _any_exists): its slot's zeros
+            return jax.lax.cond(alive(records, xs["node"]), traced, lambda c, xs: c,
+                                carry, xs), None
 
-        # the last node is a leaf: its children's cotangents are 0
-        ct_leaf = jax.tree.map(jnp.zeros_like, differentiated(root))
-        before = np.concatenate([schedule["slots"][:1], schedule["slots"][:-1]])
-        back_xs = dict(r=used, counts=counts, kind=xs["kind"], before=jnp.asarray(before),
-                       source=jnp.asarray(source))
-        (ct_records, _, ct_part), (ct_probes, index) = jax.lax.scan(
-            back, (ct_records, (ct_leaf, ct_leaf), ct_part), back_xs, reverse=True)
+        (ct_records, ct_probes, index, ct_part), _ = jax.lax.scan(
+            back, (ct_records, ct_probes, index, ct_part), xs, reverse=True)
         (ct_materials,) = table_pullback(probe_sums(ct_probes, index, len(table["k_dr"])))
         ct_part = jax.tree.map(jnp.add, ct_part, ct_materials)
         if not geometry:
