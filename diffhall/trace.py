@@ -400,38 +400,44 @@ def _tree_schedule(depth: int) -> dict[str, np.ndarray]:
     """The nodes of the full tree in depth-first pre-order (reflected child first), and
     per node: its kind; ``slots``, where the stack of rays still to trace takes its
     reflected and transmitted children's records (a dummy slot for a leaf's); ``next``,
-    the slot of the next node's record; and ``to_term``, the (TERMS + background, own
+    the slot of the next node's record; ``to_term``, the (TERMS + background, own
     terms) matrix that adds its own colour to the first-hit terms: the root's terms
     are themselves, every other node's whole colour goes to the "from surfaces" term
-    of the root's child its subtree hangs from.
+    of the root's child its subtree hangs from; and ``children``, the nodes of its
+    reflected and transmitted children (the number of nodes, a slot of nothing, for a
+    leaf's: :func:`trace_image_vjp` keeps one slot per node).
 
     The stack has depth + 2 slots: its top is the next node, a node above the leaves
     replaces itself by its transmitted child and pushes its reflected one, a leaf pops.
     """
-    kind, side, slots, nxt = [], [], [], []  # kind: 0 root, 1 reflected, 2 transmitted
+    kind, side, slots, nxt, children = [], [], [], [], []  # kind: 0 root, 1 R, 2 T
     dummy = depth + 1
+    n_nodes = 2 ** (depth + 1) - 1
 
     def visit(level: int, k: int, s: int, top: int) -> None:
+        q = len(kind)
         kind.append(k)
         side.append(s)
+        children.append([n_nodes, n_nodes])
         if level < depth:
             slots.append((top + 1, top))
             nxt.append(top + 1)
+            children[q][0] = len(kind)
             visit(level + 1, 1, s if level else 4, top + 1)
+            children[q][1] = len(kind)
             visit(level + 1, 2, s if level else 5, top)
         else:
             slots.append((dummy, dummy))
             nxt.append(max(top - 1, 0))
 
     visit(0, 0, 0, 0)
-    n_nodes = len(kind)
     # rows: TERMS then "background"; the root's own colour is its first-hit split
     to_term = np.zeros((n_nodes, len(TERMS) + 1, len(_OWN_TERMS)))
     to_term[0, [0, 1, 2, 3, 6], :] = np.eye(len(_OWN_TERMS))
     for q in range(1, n_nodes):
         to_term[q, side[q], :] = 1.0
     return dict(kind=np.asarray(kind), slots=np.asarray(slots), next=np.asarray(nxt),
-                to_term=to_term)
+                to_term=to_term, children=np.asarray(children))
 
 
 def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[str, Array]:
@@ -512,9 +518,9 @@ def _nothing_to_hit(scene: Scene) -> bool:
     return not scene.spheres.material and not scene.planes.material
 
 
-def _empty_stack(root: dict, depth: int) -> dict:
-    """The stack of records of rays still to trace: depth + 2 slots of ``root``'s shapes."""
-    return jax.tree.map(lambda x: jnp.zeros((depth + 2, *x.shape), x.dtype), root)
+def _slots(tree, n: int):
+    """``n`` zeroed slots of each leaf of ``tree``: arrays (n, *leaf.shape)."""
+    return jax.tree.map(lambda x: jnp.zeros((n, *x.shape), x.dtype), tree)
 
 
 def _put(records: dict, reflected: dict, transmitted: dict, slots: Array) -> dict:
@@ -551,7 +557,8 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
                 else {"image": background})
     schedule = _tree_schedule(scene.depth)
     root = _root(o, d, C)
-    records = _empty_stack(root, scene.depth)
+    # the stack of records of rays still to trace
+    records = _slots(root, scene.depth + 2)
 
     # Rematerialised in reverse mode: the scan then keeps only each node's record, not
     # the hundreds of values its shading makes.
@@ -581,30 +588,13 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     def step(carry, xs):
         return jax.lax.cond(_any_exists(carry[1]), traced, skipped, carry, xs), None
 
-    xs = {k: jnp.asarray(v, dtype=dtype if k == "to_term" else None)
-          for k, v in schedule.items()}
+    xs = {k: jnp.asarray(schedule[k], dtype=dtype if k == "to_term" else None)
+          for k in ("kind", "slots", "next", "to_term")}
     terms = tuple((zero,) * C for _ in range(len(TERMS) + 1 if split else 1))
     (_, _, terms), _ = jax.lax.scan(step, (records, root, terms), xs)
     if not split:
         return {"image": terms[0]}
     return dict(zip((*TERMS, "background"), terms))
-
-
-def _tree_children(depth: int) -> np.ndarray:
-    """Per node of :func:`_tree_schedule`'s order, the nodes of its reflected and
-    transmitted children (the number of nodes, a slot of nothing, for a leaf's)."""
-    n_nodes = 2 ** (depth + 1) - 1
-    children = np.full((n_nodes, 2), n_nodes)
-
-    def visit(level: int, q: int) -> int:
-        """Numbers the subtree at node q; returns the node after it."""
-        if level == depth:
-            return q + 1
-        children[q] = (q + 1, visit(level + 1, q + 1))
-        return visit(level + 1, children[q][1])
-
-    visit(0, 0)
-    return children
 
 
 def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
@@ -623,7 +613,7 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
     The same derivative as ``jax.vjp`` of :func:`trace_rays`, computed differently:
     the forward scan writes each node's children's records (17 values per ray) and
     its shadow rays' crossing counts in slots of their own, one per node (the nodes
-    of :func:`_tree_children`); the reverse scan visits the nodes backwards, reads
+    of ``_tree_schedule``'s ``children``); the reverse scan visits the nodes backwards, reads
     its node's children's cotangents from their slots of the same layout and writes
     the node's own cotangent in its slot. Each node's VJP (``jax.vjp``) recomputes
     its shading, but not its shadow rays; a node none of whose rays exists is skipped
@@ -641,17 +631,15 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
             lambda p, o, d: trace_rays(build(p), o, d, split=False)["image"], part, o, d)
         return image, pullback
     schedule = _tree_schedule(scene.depth)
-    children = _tree_children(scene.depth)
-    n_nodes = len(children)
+    n_nodes = len(schedule["kind"])
     root = _root(o, d, C)
     put = jax.lax.dynamic_update_index_in_dim
     # one slot per node and one, never written, for the leaves' children
-    records = jax.tree.map(lambda x: put(jnp.zeros((n_nodes + 1, *x.shape), x.dtype), x, 0, 0),
-                           root)
+    records = jax.tree.map(lambda buf, x: put(buf, x, 0, 0), _slots(root, n_nodes + 1), root)
     xs = dict(node=jnp.arange(n_nodes), kind=jnp.asarray(schedule["kind"]),
-              children=jnp.asarray(children))
-    counts_like = jax.eval_shape(lambda r: _node(scene, r, xs["kind"][0])[2], root)
-    stored_counts = jax.tree.map(lambda x: jnp.zeros((n_nodes, *x.shape), x.dtype), counts_like)
+              children=jnp.asarray(schedule["children"]))
+    stored_counts = _slots(jax.eval_shape(lambda r: _node(scene, r, xs["kind"][0])[2], root),
+                           n_nodes)
 
     def alive(records, q):
         """Whether any ray of node q exists (its slot's ``exists``, see _any_exists)."""
@@ -696,11 +684,10 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
     def vjp(ct_image: tuple):
         ct_image = tuple(jnp.broadcast_to(c, shape).astype(dtype) for c in ct_image)
         ct_own = [ct_image] * len(_OWN_TERMS)
-        ct_records = jax.tree.map(lambda x: jnp.zeros((n_nodes + 1, *x.shape), x.dtype),
-                                  differentiated(root))
+        ct_records = _slots(differentiated(root), n_nodes + 1)
         ct_part = jax.tree.map(jnp.zeros_like, part)
         # a skipped node's probes keep these: cotangent 0, no object
-        ct_probes = jax.tree.map(lambda x: jnp.zeros((n_nodes, *x.shape), x.dtype), probes)
+        ct_probes = _slots(probes, n_nodes)
         index = jnp.full((n_nodes, *shape), -1.0, dtype)
 
         def traced(carry, xs):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from diffhall.safe import dot, safe_normalize
-from diffhall.trace import TERMS, _tree_children, _tree_schedule, computed_once
+from diffhall.trace import TERMS, _tree_schedule, computed_once
 from diffhall.vec import Vec3, cross, select
 
 RNG = np.random.default_rng(7)
@@ -149,7 +149,7 @@ def test_schedule_traces_every_node_once_from_its_parents_record(depth):
     assert seen == sorted(seen, key=lambda p: p.replace("r", "0").replace("t", "1"))
     # the slots of trace_image_vjp, one per node: a node's children are the nodes its
     # reflected and transmitted rays are traced at, a leaf's the slot after the nodes
-    children = _tree_children(depth)
+    children = sched["children"]
     assert children.shape == (n_nodes, 2)
     for q, path in enumerate(seen):
         if len(path) - len("root") < depth:
