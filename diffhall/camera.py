@@ -1,4 +1,4 @@
-"""Camera rays (SPEC.md §2)."""
+"""Camera rays (docs/model.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The ``diffhall`` command line (SPEC.md §4): ``render`` here; ``fit`` and ``demo``
+"""The ``diffhall`` command line (docs/cli.md): ``render`` here; ``fit`` and ``demo``
 come from ``fitting.cli`` when it is installed.
 
 Exit status 0 on success, 2 for bad input (a one-line message on stderr, no
@@ -22,7 +22,7 @@ PROG = "diffhall"
 _DESCRIPTION = """\
 A differentiable ray tracer of the Hall illumination model.
 
-Scenes are TOML files (see SPEC.md §3 and the examples in data/scenes/).
+Scenes are TOML files (see docs/scene_file.md and the examples in data/scenes/).
 Images are written by extension: .png (sRGB, 8-bit), .exr or .npy (linear float32).
 """
 

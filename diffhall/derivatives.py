@@ -2,7 +2,7 @@
 
 A derivative image has the render's shape (H, W, C): pixel (r, c) channel k holds
 dI[r, c, k]/dp, the change of that pixel's radiance per unit change of the
-parameter at ``path`` (a path of SPEC.md §4, as ``scene.get`` takes it). It is
+parameter at ``path`` (a path of docs/cli.md, as ``scene.get`` takes it). It is
 computed exactly by forward-mode differentiation (``jax.jvp``): one pass through
 the renderer carries a tangent per parameter component, no finite differences and no
 reverse-mode memory.

@@ -1,6 +1,6 @@
-"""The Hall illumination model: one function per term of SPEC.md §1.
+"""The Hall illumination model: one function per term of docs/model.md.
 
-Arguments are named by the symbols of SPEC.md; the formulas are elementwise, so any
+Arguments are named by the symbols of docs/model.md; the formulas are elementwise, so any
 broadcast-compatible layout works. Vectors are ``Vec3`` (one array per component)
 or arrays with a trailing axis of 3 (see :func:`diffhall.safe.dot`). The renderer
 calls each term once per colour channel with per-ray arrays of shape (N,); the

@@ -1,4 +1,4 @@
-"""Images on disk, chosen by extension (SPEC.md §4).
+"""Images on disk, chosen by extension (docs/cli.md).
 
 - ``.png``: sRGB-encoded, clamped to [0, 1], 8-bit; 1 channel (grey) or 3 (RGB).
   Loading decodes sRGB back to linear radiance.

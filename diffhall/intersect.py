@@ -21,7 +21,7 @@ from .safe import dot, safe_div, safe_normalize, safe_sqrt
 from .stored import computed_once
 from .vec import Vec3, select
 
-# Secondary and shadow rays start this far off the surface (SPEC.md §1).
+# Secondary and shadow rays start this far off the surface (docs/model.md).
 RAY_OFFSET = 1e-4
 
 

@@ -1,4 +1,4 @@
-"""Scene files (SPEC.md §3): TOML in, a validated :class:`~diffhall.Scene` out, and back.
+"""Scene files (docs/scene_file.md): TOML in, a validated :class:`~diffhall.Scene` out, and back.
 
 Every refusal is a :class:`~diffhall.SceneError` whose message reads
 ``FILE:LINE: KEY: what was expected, got what`` (``LINE`` where it can be found),
@@ -42,7 +42,7 @@ ETA_NAMES: dict[str, float] = {
     "sapphire": 1.77,
     "diamond": 2.417,
 }
-"""Named refractive indices that ``eta`` may be given as (SPEC.md §3)."""
+"""Named refractive indices that ``eta`` may be given as (docs/scene_file.md)."""
 
 FRESNEL_MODES = ("constant", "dielectric")
 OBJECT_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal")}
@@ -63,7 +63,7 @@ def load_scene(source: str | os.PathLike | Mapping[str, Any]) -> Scene:
 
     A string holding a line break is TOML text (no file name has one); any other
     string is a path. Raises :class:`~diffhall.SceneError` naming the file, key,
-    line and what was expected for anything SPEC.md §3 refuses. Floats are JAX's
+    line and what was expected for anything docs/scene_file.md refuses. Floats are JAX's
     default dtype (float64 under ``jax_enable_x64``).
     """
     if isinstance(source, Mapping):
@@ -636,7 +636,7 @@ def _floats(values: Any) -> str:
 
 
 def _write_toml(scene: Scene) -> str:
-    out = ["# diffhall scene (SPEC.md §3), written by diffhall.save_scene", ""]
+    out = ["# diffhall scene (docs/scene_file.md), written by diffhall.save_scene", ""]
     out += ["[render]", f"depth = {scene.depth}", f"spp = {scene.spp}",
             f"background = {_floats(scene.background)}", ""]
     single = len(scene.cameras) == 1 and scene.cameras[0].name == "default"

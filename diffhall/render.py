@@ -139,7 +139,7 @@ def render_terms(
     scene: Scene, camera: str | int | None = None, *, tile_size: int = DEFAULT_TILE_SIZE,
     mesh: Mesh | None = None,
 ) -> dict[str, Float[Array, "H W C"]]:
-    """The image split into SPEC.md §1's six terms at the primary hit.
+    """The image split into docs/model.md's six terms at the primary hit.
 
     Keys are ``diffhall.TERMS`` plus ``"background"`` (the background colour of
     pixels whose camera ray hit nothing); the values sum to :func:`render`.

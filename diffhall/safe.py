@@ -6,7 +6,7 @@ differentiates the untaken branch, and ``0 * inf`` there is NaN in the gradient.
 Values and derivatives (forward and reverse mode, float32 and float64) are finite
 for every finite input.
 
-Conventions where the true derivative is unbounded or undefined (SPEC.md §1):
+Conventions where the true derivative is unbounded or undefined (docs/model.md):
 
 - ``safe_sqrt`` at x <= 0: value 0, derivative 0 (at 0 the one-sided derivative is
   +inf). This is the convention at a tangent hit on a sphere (discriminant 0) and,
@@ -14,7 +14,7 @@ Conventions where the true derivative is unbounded or undefined (SPEC.md §1):
 - ``safe_norm`` and ``safe_normalize`` of a zero vector: 0 (the zero vector),
   derivative 0. ``safe_div`` by 0: value 0, derivative 0 in both arguments.
 - ``safe_pow(x, n)`` = max(0, x)^n for x <= 0: value 0 and derivative 0 in x and n,
-  also at n = 0 (SPEC.md defines the value as 0 there, so this is exact for x < 0).
+  also at n = 0 (docs/model.md defines the value as 0 there, so this is exact for x < 0).
   For 0 < x < ``POW_FLOOR`` the base is floored: value POW_FLOOR^n, derivative 0
   in x. So d/dx = n x^(n-1) stays finite for n < 1 (at most n 1e30) and
   d/dn = x^n log x stays bounded (|log POW_FLOOR| < 70) as x -> 0 with n -> 0,
@@ -50,7 +50,7 @@ from .vec import Vec3, select
 # keeps n * x^(n-1) finite there for every n >= 0 (at n = 0 the factor n is 0).
 POW_FLOOR = 1e-30
 # Above exp(POW_LOG_CAP) a power is capped (with derivative 0): only a base above 1 gets
-# there, i.e. a transmittance T > 1 (which SPEC.md allows) over a long ray, and
+# there, i.e. a transmittance T > 1 (which docs/model.md allows) over a long ray, and
 # without the cap T^dist overflows float32 to inf. exp(40) ~ 2.4e17 leaves headroom
 # for the products the terms form with it.
 POW_LOG_CAP = 40.0

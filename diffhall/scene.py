@@ -42,7 +42,7 @@ def _array(x: Any) -> Array:
 
 
 class Camera(eqx.Module):
-    """A pinhole camera (SPEC.md §2)."""
+    """A pinhole camera (docs/model.md)."""
 
     eye: Float[Array, 3]  # the camera's position
     look_at: Float[Array, 3]  # a point the camera looks at
@@ -61,7 +61,7 @@ class Lights(eqx.Module):
 
 
 class Materials(eqx.Module):
-    """All materials, stacked per field (SPEC.md §3); index m is ``names[m]``."""
+    """All materials, stacked per field (docs/scene_file.md); index m is ``names[m]``."""
 
     k_dr: Float[Array, " M"]  # diffuse reflection coefficient
     k_sr: Float[Array, " M"]  # specular reflection coefficient
@@ -120,7 +120,7 @@ MATERIAL_DEFAULTS: dict[str, Any] = dict(
 class Scene(eqx.Module):
     """A whole scene. Build one with :func:`make_scene` or :func:`diffhall.load_scene`.
 
-    ``objects`` records the order of SPEC.md's ``[[objects]]`` list as
+    ``objects`` records the order of docs/scene_file.md's ``[[objects]]`` list as
     ``(kind, index)`` pairs so that ``objects.I.FIELD`` paths and files round-trip.
     """
 
@@ -165,7 +165,7 @@ class Scene(eqx.Module):
         return self.cameras.index(self.camera(camera))
 
     def get(self, path: str) -> Array:
-        """The value at a parameter path such as ``materials.glass.eta`` (SPEC.md §4)."""
+        """The value at a parameter path such as ``materials.glass.eta`` (docs/cli.md)."""
         where, index = _locate(self, path)
         return where(self)[index]
 
@@ -336,7 +336,7 @@ def make_scene(
 ) -> Scene:
     """Build a :class:`Scene` in Python, without a file.
 
-    ``materials`` maps a name to SPEC.md §3 fields (every one optional; ``F_dr`` may be
+    ``materials`` maps a name to docs/scene_file.md fields (every one optional; ``F_dr`` may be
     ``{"checker": {"colors": [a, b], "size": s}}``; ``fresnel`` is ``"constant"`` or
     ``"dielectric"``). ``objects`` are dicts with ``type`` ``"sphere"`` (``center``,
     ``radius``) or ``"plane"`` (``point``, ``normal``) and ``material``. ``lights``

@@ -1,4 +1,4 @@
-"""The Hall ray tree (SPEC.md §1), traced node by node in one ``lax.scan``.
+"""The Hall ray tree (docs/model.md), traced node by node in one ``lax.scan``.
 
 The tree is full and its shape static; its nodes are traced depth-first, each step
 of the scan tracing one node for every ray of the batch, the rays still to trace
@@ -45,7 +45,7 @@ TERMS = (
     "reflection_from_surfaces",
     "transmission_from_surfaces",
 )
-"""The six terms of SPEC.md §1, in the lecture's order."""
+"""The six terms of docs/model.md, in the lecture's order."""
 
 
 # --------------------------------------------------------------------- colours
@@ -441,7 +441,7 @@ def _tree_schedule(depth: int) -> dict[str, np.ndarray]:
 
 
 def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[str, Array]:
-    """The colour along each ray, split into SPEC.md §1's six terms at the first hit.
+    """The colour along each ray, split into docs/model.md's six terms at the first hit.
 
     Returns the six ``TERMS`` plus ``"background"`` (the background colour where the
     ray itself hit nothing); they sum to the colour I along each ray. Shapes (N, C).

@@ -246,7 +246,7 @@ def fit(
 
     ``targets`` is one image (H, W, C) for the scene's first camera, or a mapping
     camera name -> image (the views are fitted jointly, their residuals concatenated).
-    ``free`` lists parameter paths (SPEC.md §4): ``materials.NAME.FIELD``,
+    ``free`` lists parameter paths (docs/cli.md): ``materials.NAME.FIELD``,
     ``lights.I.color``, ``ambient.color``, ``medium.T`` and any other path
     ``scene.get`` knows. ``scene`` holds the start values. ``solver`` is one of
     :data:`SOLVERS`; ``rtol``/``atol`` are optimistix's tolerances on the

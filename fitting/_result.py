@@ -43,7 +43,7 @@ class FitResult(eqx.Module):
     wall_time: float  # seconds, compiling included
 
     def to_dict(self) -> dict[str, Any]:
-        """SPEC.md §4's RESULT.json as a dict, plus what the images do not determine."""
+        """docs/cli.md's RESULT.json as a dict, plus what the images do not determine."""
         return {
             "params": self.params,
             "std_err": self.std_err,
@@ -58,7 +58,7 @@ class FitResult(eqx.Module):
         }
 
     def to_json(self) -> str:
-        """The text of RESULT.json (SPEC.md §4)."""
+        """The text of RESULT.json (docs/cli.md)."""
         return json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
 
     def summary(self) -> str:

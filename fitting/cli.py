@@ -1,4 +1,4 @@
-"""``diffhall fit`` and ``diffhall demo`` (SPEC.md §4); ``diffhall.cli`` adds them.
+"""``diffhall fit`` and ``diffhall demo`` (docs/cli.md); ``diffhall.cli`` adds them.
 
 Bad input raises :class:`diffhall.InputError` (``diffhall.cli.main`` turns it into a
 one-line message and exit status 2). Outputs are checked before the fit starts and

@@ -11,7 +11,7 @@ independent float64 reference of tests/reference.py, and writes to tests/golden/
   float32 backend may legitimately differ;
 - ``hall_24.png``: the image sRGB-encoded and enlarged 8x, for a person to look at.
 
-Only regenerate after a change of the renderer that SPEC.md asks for, and look at
+Only regenerate after a change of the renderer that docs/model.md asks for, and look at
 the PNG before committing it.
 """
 

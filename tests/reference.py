@@ -1,6 +1,6 @@
-"""An independent plain-NumPy (float64) implementation of SPEC.md §1–2.
+"""An independent plain-NumPy (float64) implementation of docs/model.md.
 
-Written from SPEC.md alone, not from diffhall's code: a straightforward recursive
+Written from docs/model.md alone, not from diffhall's code: a straightforward recursive
 tracer, one ray at a time, slow and obvious. It reads a *spec*: the keyword
 arguments of ``diffhall.make_scene`` with the camera given as a dict of
 ``make_camera``'s arguments (``scene_from_spec`` turns a spec into a diffhall
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-OFFSET = 1e-4  # SPEC.md §1: secondary and shadow rays start at P + 1e-4 (±N)
+OFFSET = 1e-4  # docs/model.md: secondary and shadow rays start at P + 1e-4 (±N)
 
 TERM_NAMES = (
     "ambient",
@@ -37,7 +37,7 @@ def normalize(v: np.ndarray) -> np.ndarray:
 
 
 def max0_pow(x: float, n: float) -> float:
-    """max(0, x)^n: 0 wherever x <= 0, for every n >= 0 (SPEC.md §1)."""
+    """max(0, x)^n: 0 wherever x <= 0, for every n >= 0 (docs/model.md)."""
     return x**n if x > 0 else 0.0
 
 
@@ -59,7 +59,7 @@ def fresnel_unpolarised(cos_i: float, eta_1: float, eta_2: float) -> float:
 
 
 class Reference:
-    """SPEC.md §1–2 for one spec; ``render()`` gives the image and per-pixel margins."""
+    """docs/model.md for one spec; ``render()`` gives the image and per-pixel margins."""
 
     def __init__(self, spec: dict[str, Any]):
         C = int(spec.get("n_channels", 3))

@@ -1,4 +1,4 @@
-"""``diffhall fit`` and ``diffhall demo`` end to end (SPEC.md §4)."""
+"""``diffhall fit`` and ``diffhall demo`` end to end (docs/cli.md)."""
 
 from __future__ import annotations
 

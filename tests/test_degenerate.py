@@ -1,4 +1,4 @@
-"""Degenerate cases (SPEC.md §1, last paragraph): every value and every gradient is
+"""Degenerate cases (docs/model.md, last paragraph): every value and every gradient is
 finite, and equals the known limit where there is one.
 
 Everything here runs with ``jax_debug_nans`` on. The renders share one scene
@@ -115,7 +115,7 @@ def terms(scene: dh.Scene) -> dict[str, np.ndarray]:
 
 
 def _camera_rays(eye, look_at, fov, width, height):
-    """SPEC.md §2's primary rays, in NumPy: (height, width, 3) unit directions."""
+    """docs/model.md's primary rays, in NumPy: (height, width, 3) unit directions."""
     eye, look_at = np.asarray(eye, float), np.asarray(look_at, float)
     forward = (look_at - eye) / np.linalg.norm(look_at - eye)
     right = np.cross(forward, [0.0, 1.0, 0.0])
@@ -242,7 +242,7 @@ def test_zero_transmittance():
 
 
 def test_transmittance_above_one_over_long_rays():
-    """T > 1 (allowed by SPEC.md) over a long ray would overflow T^dist to inf: a
+    """T > 1 (allowed by docs/model.md) over a long ray would overflow T^dist to inf: a
     mirror floor reflects the camera rays up to a ceiling 1000 away through a medium
     with T = 1.17 (1.17^1000 ~ 1e68). The capped power keeps everything finite."""
     scene = dh.make_scene(
@@ -389,7 +389,7 @@ def test_fresnel_at_beta_one_and_grazing(x64):
     for near, far in ((1.0, 1.5), (1.5, 1.0), (1.0, 1.0)):
         R, _, _ = _value_and_derivatives(fresnel_reflectance, _array(0.0), _array(near),
                                          _array(far))
-        # grazing: R = 1 at an interface; none at matched indices, R = 0 (SPEC.md §1)
+        # grazing: R = 1 at an interface; none at matched indices, R = 0 (docs/model.md)
         assert R == (0.0 if near == far else 1.0)
         R_near_grazing = fresnel_reflectance(_array(1e-4), _array(near), _array(far))
         assert near == far or 1.0 - R_near_grazing < 1e-2

@@ -1,6 +1,6 @@
 """Derivatives of ``render`` against float64 central finite differences, in both AD modes.
 
-One scene, in which every parameter kind of SPEC.md §1 changes the image, supplies
+One scene, in which every parameter kind of docs/model.md changes the image, supplies
 all the derivatives: one ``jacfwd`` and one reverse-mode Jacobian over a dict of
 every material, light, ambient, medium and background path, so that two compiles
 serve every parameter. The reverse Jacobian carries one extra cotangent row of

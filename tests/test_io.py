@@ -1,4 +1,4 @@
-"""Scene files: loading, defaults, round trips and every bad-input class of SPEC.md §3."""
+"""Scene files: loading, defaults, round trips and every bad-input class of docs/scene_file.md."""
 
 from __future__ import annotations
 
@@ -141,7 +141,7 @@ def test_values_and_defaults(valid):
     assert s.materials.dielectric == (False, True, False)
     np.testing.assert_allclose(s.get("materials.glass.eta"), 1.52)  # named index
     np.testing.assert_allclose(s.get("medium.eta"), 1.00029)
-    # every material field has SPEC.md §3's default where the file gives none
+    # every material field has docs/scene_file.md's default where the file gives none
     np.testing.assert_array_equal(s.get("materials.red.k_st"), 0.0)
     np.testing.assert_array_equal(s.get("materials.floor.n"), 1.0)
     np.testing.assert_array_equal(s.get("materials.floor.n_t"), 1.0)

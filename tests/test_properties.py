@@ -1,4 +1,4 @@
-"""Properties every render must have (SPEC.md §1–2), whatever the values.
+"""Properties every render must have (docs/model.md), whatever the values.
 
 One scene structure (``SPEC``) is compiled at depths 0, 1 and 2 through
 ``render_terms``; everything else changes values only (``scene.set``), so no
@@ -154,7 +154,7 @@ def spec_with(changes: dict) -> dict:
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(changes=values(clear_of_floor=True))
 def test_random_values_match_the_reference(scenes, changes):
-    """Any values on this structure render as SPEC.md says (see test_reference_images
+    """Any values on this structure render as docs/model.md says (see test_reference_images
     for the tolerance and the exempt pixels)."""
     scene = scenes[2]
     for path, value in changes.items():

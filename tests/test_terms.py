@@ -1,4 +1,4 @@
-"""Each Hall term of SPEC.md §1 against closed-form values.
+"""Each Hall term of docs/model.md against closed-form values.
 
 First the term functions of ``diffhall.hall`` (and the refraction helpers of
 ``diffhall.safe``) at chosen points, then whole renders of three tiny scenes
@@ -6,7 +6,7 @@ First the term functions of ``diffhall.hall`` (and the refraction helpers of
 (``render_terms``, depth 1); the tests change it only with ``scene.set``.
 
 Closed-form pixel values are computed in float64 from the camera formula of
-SPEC.md §2 and the analytic ray-sphere / ray-plane hits; diffhall renders in
+docs/model.md and the analytic ray-sphere / ray-plane hits; diffhall renders in
 float32, so values agree to ~1e-6 relative (TOL). Pixels whose sample ray is
 within 1e-4 of a discontinuity (a silhouette, a checker edge, the critical angle)
 are left out, and each test checks that it still looks at most of the image.
@@ -26,7 +26,7 @@ from diffhall import hall
 from diffhall.safe import fresnel_reflectance, refract
 
 TOL = dict(rtol=2e-5, atol=2e-6)
-OFFSET = 1e-4  # SPEC.md §1: secondary rays start 1e-4 off the surface
+OFFSET = 1e-4  # docs/model.md: secondary rays start 1e-4 off the surface
 
 
 def col(*values):
@@ -240,7 +240,7 @@ def test_fresnel_reflectance_against_textbook_values():
 
 
 def pixel_rays(camera: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(eye, directions (H, W, 3)) of the pixel centres, float64 (SPEC.md §2)."""
+    """(eye, directions (H, W, 3)) of the pixel centres, float64 (docs/model.md)."""
     W, H = camera["width"], camera["height"]
     points = [(c + 0.5, r + 0.5) for r in range(H) for c in range(W)]
     dirs = ref.Reference(dict(camera=camera, materials={}, objects=[])).directions(points)
@@ -464,7 +464,7 @@ def test_render_transmitted_highlight(slab_rig, medium_eta, slab_eta):
 
 # Rig 3: a checker floor seen from straight above its point P0 and two transparent
 # spheres on the directional light's line from P0.
-P0 = np.array([0.2, -0.35, 0.3])  # y = -0.5 cells of 0.7: inside a cell, as SPEC.md asks
+P0 = np.array([0.2, -0.35, 0.3])  # y = -0.5 cells of 0.7: inside a cell, as docs/model.md asks
 LIGHT_DIR = np.array([1.0, 1.0, 0.5]) / 1.5
 CHECKER_COLORS = np.array([[0.9, 0.85, 0.8], [0.2, 0.3, 0.4]])
 FAR_AWAY = [50.0, 60.0, 70.0]
