@@ -1,11 +1,12 @@
 """diffhall: a differentiable renderer of the Hall illumination model, in JAX."""
 
+# first: in the diffhall command, signal handlers go in before JAX is imported
+from . import process  # noqa: F401
 from .compiler import COMPILER_OPTIONS
 from .derivatives import derivative_image, derivative_images
 from .display import diverging, image_grid, show, show_derivative, tonemap
 from .gradient import loss_and_grad, squared_error
-from .images import load_image, save_image, srgb_decode, srgb_encode
-from .io import ETA_NAMES, dumps_scene, load_scene, loads_scene, save_scene
+from .images import load_image, load_stored, save_image, srgb_decode, srgb_encode
 from .render import DEFAULT_TILE_SIZE, render, render_terms
 from .scene import (
     Camera,
@@ -20,6 +21,8 @@ from .scene import (
     make_camera,
     make_scene,
 )
+from .scene_reader import ETA_NAMES, load_scene, loads_scene
+from .scene_writer import dumps_scene, save_scene
 from .trace import TERMS
 
 __all__ = [
@@ -43,6 +46,7 @@ __all__ = [
     "image_grid",
     "load_image",
     "load_scene",
+    "load_stored",
     "loss_and_grad",
     "loads_scene",
     "make_camera",

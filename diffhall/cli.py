@@ -15,9 +15,10 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
-from . import sharding
+from . import limits, sharding
 
 PROG = "diffhall"
+_INT32_MAX = 2**31 - 1
 
 _DESCRIPTION = """\
 A differentiable ray tracer of the Hall illumination model.
@@ -52,6 +53,14 @@ examples:
 """
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument error on one line of stderr, like every other refusal (the usage is
+    in --help)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {message} (see '{self.prog} --help')\n")
+
+
 def _at_least(low: int, what: str) -> Callable[[str], int]:
     def parse(text: str) -> int:
         try:
@@ -60,6 +69,8 @@ def _at_least(low: int, what: str) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
         if value < low:
             raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
+        if value > _INT32_MAX:  # the renderer's sizes and counts are 32-bit
+            raise argparse.ArgumentTypeError(f"expected {what} up to {_INT32_MAX}, got {value}")
         return value
 
     return parse
@@ -94,6 +105,7 @@ def _add_render(subparsers) -> None:
     p.add_argument("--depth", metavar="D", type=_at_least(0, "an integer >= 0"),
                    help="ray-tree depth; 0 renders the local terms only "
                         "(default: the file's [render] depth)")
+    limits.add_force_argument(p)
     sharding.add_distributed_arguments(p)
     p.set_defaults(func=render_command)
 
@@ -118,10 +130,12 @@ def _progress(width: int, height: int) -> Callable[[int, int], None]:
 def render_command(args: argparse.Namespace) -> int:
     """``diffhall render``: load, override, check the output path, render, save."""
     from .images import check_image_path, save_image
-    from .io import load_scene
     from .render import render
     from .scene import InputError, SceneError
+    from .scene_reader import load_scene
 
+    inputs = [("the scene file", args.scene)]
+    check_image_path(args.output, what="-o", inputs=inputs)  # before any work
     mesh = sharding.mesh_from_arguments(args)  # joins other processes before any JAX work
     scene = load_scene(args.scene)
     if args.camera is None:
@@ -145,12 +159,14 @@ def render_command(args: argparse.Namespace) -> int:
         scene = scene.replace(spp=args.spp)
     if args.depth is not None:
         scene = scene.replace(depth=args.depth)
-    output = check_image_path(args.output, scene.n_channels)
+    output = check_image_path(args.output, scene.n_channels, what="-o", inputs=inputs)
+    limits.check_render(scene, index, force=args.force)
 
     progress = _progress(camera.width, camera.height) if sys.stderr.isatty() else None
     image = sharding.to_host(render(scene, index, progress=progress, mesh=mesh))
     if not sharding.is_writer():
         return 0
+    limits.check_rendered(image, scene)
     save_image(output, image)
     if sys.stderr.isatty():
         print(f"wrote {output} ({camera.width}x{camera.height}, C = {scene.n_channels})",
@@ -186,7 +202,7 @@ def build_parser(*, with_fitting: bool = True) -> argparse.ArgumentParser:
         version = importlib.metadata.version("diffhall")
     except importlib.metadata.PackageNotFoundError:  # run from a source tree
         version = "unknown version"
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog=PROG, description=_DESCRIPTION, epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

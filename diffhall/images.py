@@ -1,30 +1,47 @@
 """Images on disk, chosen by extension (docs/cli.md).
 
 - ``.png``: sRGB-encoded, clamped to [0, 1], 8-bit; 1 channel (grey) or 3 (RGB).
-  Loading decodes sRGB back to linear radiance.
+  Loading reads 8- and 16-bit PNGs (grey, RGB, with an opaque alpha) and decodes
+  sRGB back to linear radiance.
+- ``.jpg`` / ``.jpeg`` (loading only): 8-bit grey or RGB, sRGB-encoded.
 - ``.exr``: linear float32, full range, any number of channels (R, G, B for C = 3,
   Y for C = 1, S0, S1, ... otherwise), lossless ZIP compression.
 - ``.npy``: linear float32, full range, shape (H, W, C).
 
 Images in memory are linear radiance of shape (height, width, C), row 0 at the top;
-:func:`load_image` always returns float32 (H, W, C). Writes are atomic: a failed
-write leaves no partial file and an existing file untouched.
+:func:`load_image` always returns float32 (H, W, C), :func:`load_stored` the values
+as the file stores them. A file is read by its extension's format only (a ``.png``
+that is not a PNG is refused, not guessed at), and its size is read from its header
+and checked before its pixels are decoded, so a small file that decodes to a huge
+image costs nothing. Writes are atomic (:mod:`diffhall.outputs`): a failed write
+leaves no partial file and an existing file untouched.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import re
+import struct
+import sys
+import tempfile
+import warnings
+import zlib
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from .io import atomic_path, atomic_write
+from .outputs import atomic_path, atomic_write, check_outputs
 from .scene import InputError
 
 IMAGE_EXTENSIONS = (".png", ".exr", ".npy")
+"""The extensions images are written as."""
+READ_EXTENSIONS = (*IMAGE_EXTENSIONS, ".jpg", ".jpeg")
+"""The extensions images are read from."""
 
 
 def srgb_encode(linear: ArrayLike) -> np.ndarray:
@@ -42,12 +59,12 @@ def srgb_decode(encoded: ArrayLike) -> np.ndarray:
                     np.power((np.maximum(x, 0.04045) + 0.055) / 1.055, 2.4))
 
 
-def _extension(path: Path) -> str:
+def _extension(path: Path, known: tuple[str, ...] = IMAGE_EXTENSIONS) -> str:
     ext = path.suffix.lower()
-    if ext not in IMAGE_EXTENSIONS:
+    if ext not in known:
         shown = repr(path.suffix) if path.suffix else "no extension"
         raise InputError(f"{path}: unknown image type ({shown}); expected a file name "
-                         f"ending in {', '.join(IMAGE_EXTENSIONS)}")
+                         f"ending in {', '.join(known)}")
     return ext
 
 
@@ -63,27 +80,21 @@ def _as_hwc(image: Any, path: Path) -> np.ndarray:
     return img
 
 
-def check_image_path(path: str | os.PathLike, n_channels: int | None = None) -> Path:
+def check_image_path(path: str | os.PathLike, n_channels: int | None = None, *,
+                     what: str = "", inputs: Iterable[tuple[str, Any]] = ()) -> Path:
     """Check, before any work, that an image can be saved at ``path``.
 
     Refuses (with :class:`~diffhall.InputError`) an unknown extension, a PNG for an
-    image of C other than 1 or 3, a folder that does not exist or cannot be written,
-    and a path that is a folder.
+    image of C other than 1 or 3, and whatever :func:`diffhall.outputs.check_outputs`
+    refuses (``inputs``, ``(what, path)`` pairs, are the run's inputs; ``what`` names
+    the option the path came from).
     """
     path = Path(path)
     ext = _extension(path)
     if ext == ".png" and n_channels is not None and n_channels not in (1, 3):
         raise InputError(_png_channels_message(path, n_channels))
-    folder = path.parent
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder, expected an image file name")
-    if folder.exists() and not folder.is_dir():
-        raise InputError(f"cannot write {path}: {folder} is not a folder")
-    if not folder.is_dir():
-        raise InputError(f"cannot write {path}: the folder {folder} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise InputError(f"cannot write {path}: no permission to write in {folder}")
-    return path
+    (checked,) = check_outputs([(what, path)], inputs)
+    return checked
 
 
 def _png_channels_message(path: Path, C: int) -> str:
@@ -142,69 +153,381 @@ def _write_exr(path: Path, img: np.ndarray) -> None:
 # --------------------------------------------------------------------------- loading
 
 
-def load_image(path: str | os.PathLike) -> Float[np.ndarray, "H W C"]:
+def load_image(
+    path: str | os.PathLike, *, expected_shape: tuple[int, int] | None = None
+) -> Float[np.ndarray, "H W C"]:
     """A linear float32 image (H, W, C) from ``path``, by extension (see module doc).
 
-    PNGs (8- or 16-bit, grey or RGB, opaque alpha allowed) are decoded from sRGB.
-    Raises :class:`~diffhall.InputError` for a missing or unreadable file.
+    PNGs (8- or 16-bit, grey or RGB, opaque alpha allowed) and JPEGs are decoded from
+    sRGB; EXR and NPY files are linear already (:func:`load_stored` gives the values
+    as stored). ``expected_shape`` (height, width) is compared with the file's header
+    before its pixels are decoded. Raises :class:`~diffhall.InputError` for a missing,
+    unreadable or mis-sized file, and for values beyond float32's range.
+    """
+    values, bits = load_stored(path, expected_shape=expected_shape)
+    if bits is not None:
+        values = srgb_decode(values)
+    with np.errstate(over="ignore"):
+        image = values.astype(np.float32)
+    overflow = np.isinf(image) & np.isfinite(values)
+    if overflow.any():
+        top = float(np.max(np.abs(values[overflow])))
+        raise InputError(f"{path}: values up to {top:.3g} do not fit float32 (at most "
+                         f"{float(np.finfo(np.float32).max):.3g})")
+    return image
+
+
+def load_stored(
+    path: str | os.PathLike, *, expected_shape: tuple[int, int] | None = None
+) -> tuple[Float[np.ndarray, "H W C"], int | None]:
+    """The image's values as stored, float64 (H, W, C), and its bit depth.
+
+    Integer formats (8- or 16-bit PNG, JPEG) are divided by 255 or 65535, not decoded
+    from sRGB, and give their bit depth, 8 or 16 (PNGs of 1, 2 or 4 bits are read as
+    8); EXR and NPY values are as stored (linear), with bit depth None. An opaque alpha
+    channel is dropped; a transparent pixel, an animated PNG or a multi-part or deep
+    EXR is refused. The size is read from the header first: a file whose (height,
+    width) is not ``expected_shape``, or whose pixels would not fit in memory, is
+    refused (:class:`~diffhall.InputError`) before anything is decoded.
     """
     path = Path(path)
-    ext = _extension(path)
-    if not path.exists():
-        raise InputError(f"{path}: no such image file")
-    if path.is_dir():
+    ext = _extension(path, READ_EXTENSIONS)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such image file") from None
+    except OSError as err:
+        raise InputError(f"{path}: cannot read the image ({err.strerror})") from None
+    if os.path.isdir(path):
         raise InputError(f"{path}: is a folder, expected an image file")
-    if ext == ".png":
-        return _read_png(path)
-    if ext == ".npy":
-        return _read_npy(path)
-    return _read_exr(path)
+    if not (st.st_mode & 0o170000) == 0o100000:
+        raise InputError(f"{path}: not a regular file (a device, pipe or socket); "
+                         "expected an image file")
+    try:
+        f = open(path, "rb")
+    except OSError as err:
+        raise InputError(f"{path}: cannot read the image ({err.strerror})") from None
+    with f:
+        if ext == ".png":
+            return _read_png(f, path, expected_shape)
+        if ext in (".jpg", ".jpeg"):
+            return _read_jpeg(f, path, expected_shape), 8
+        if ext == ".npy":
+            return _read_npy(f, path, expected_shape), None
+    return _read_exr(path, expected_shape), None
 
 
-def _drop_opaque_alpha(img: np.ndarray, opaque: float, path: Path) -> np.ndarray:
-    if not np.all(img[:, :, -1] == opaque):
+def _check_size(path: Path, height: int, width: int, channels: int,
+                expected_shape: tuple[int, int] | None) -> None:
+    """Refuse, from the header, an image of the wrong size or too big to read."""
+    if height < 1 or width < 1 or channels < 1:
+        raise InputError(f"{path}: the image has no pixels ({width}x{height}, "
+                         f"{channels} channel(s))")
+    if expected_shape is not None and (height, width) != tuple(expected_shape):
+        h, w = expected_shape
+        raise InputError(f"{path}: the image is {width}x{height}; expected {w}x{h}")
+    from .limits import machine_memory
+
+    need = 3 * 8 * height * width * channels  # float64 values and two working copies
+    have = machine_memory()
+    if need > have:
+        raise InputError(f"{path}: a {width}x{height} image with {channels} channel(s) "
+                         f"needs {need / 2**30:.3g} GiB to read; this machine has "
+                         f"{have / 2**30:.3g} GiB")
+
+
+def _opaque(img: np.ndarray, top: float, path: Path) -> np.ndarray:
+    """``img`` without its alpha channel, which must be opaque (``top``) everywhere."""
+    if not np.all(img[:, :, -1] == top):
         raise InputError(f"{path}: the image has transparent pixels (an alpha channel "
                          "below 1); expected an opaque image")
     return img[:, :, :-1]
 
 
-def _read_png(path: Path) -> np.ndarray:
-    import imageio.v3 as iio
-
+@contextlib.contextmanager
+def _library_output() -> Iterator[list[str]]:
+    """What a library prints while it reads (OpenEXR prints its warnings to C's stderr
+    and Python's stdout rather than raising them), kept off the user's terminal; the
+    list yielded holds its lines afterwards, for an error message."""
+    lines: list[str] = []
     try:
-        pixels = iio.imread(path, extension=".png")
-    except Exception as err:  # imageio raises many types for a broken file
-        raise InputError(f"{path}: not a readable PNG image ({err})") from None
-    if pixels.dtype not in (np.uint8, np.uint16):
-        raise InputError(f"{path}: expected an 8- or 16-bit PNG, got {pixels.dtype} pixels")
-    top = float(np.iinfo(pixels.dtype).max)
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no file descriptor 2: nothing to keep off it
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield lines
+        return
+    with tempfile.TemporaryFile() as caught, contextlib.redirect_stdout(io.StringIO()) as out:
+        os.dup2(caught.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            caught.seek(0)
+            text = caught.read().decode("utf-8", "replace") + out.getvalue()
+            lines += [line.strip() for line in text.splitlines() if line.strip()]
+
+
+def _first_line(err: BaseException) -> str:
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return lines[0] if lines else type(err).__name__
+
+
+# ---- PNG
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples per pixel
+_PNG_DEPTHS = {0: (1, 2, 4, 8, 16), 2: (8, 16), 3: (1, 2, 4, 8), 4: (8, 16), 6: (8, 16)}
+# Adam7: (x0, y0, dx, dy) of each pass
+_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2),
+          (0, 1, 1, 2))
+
+
+def _png_chunks(f, path: Path) -> Iterator[tuple[bytes, int, int]]:
+    """(type, data offset, length) of each chunk up to IEND; the caller may read the
+    data before asking for the next."""
+    while True:
+        head = f.read(8)
+        if len(head) < 8:
+            raise InputError(f"{path}: not a readable PNG image (it ends before its "
+                             "IEND chunk)")
+        length, kind = struct.unpack(">I4s", head)
+        offset = f.tell()
+        yield kind, offset, length
+        if kind == b"IEND":
+            return
+        f.seek(offset + length + 4)  # the data and its CRC
+
+
+def _read_png(f, path: Path, expected_shape) -> tuple[np.ndarray, int]:
+    if f.read(8) != _PNG_SIGNATURE:
+        raise InputError(f"{path}: not a readable PNG image (it does not start with the "
+                         "PNG signature)")
+    ihdr, frames, trns, idat = None, 1, None, []
+    for kind, offset, length in _png_chunks(f, path):
+        if kind == b"IHDR" and length == 13:
+            ihdr = struct.unpack(">IIBBBBB", f.read(13))
+        elif kind == b"acTL" and length == 8:
+            frames = struct.unpack(">II", f.read(8))[0]
+        elif kind == b"tRNS":
+            trns = f.read(length)
+        elif kind == b"IDAT":
+            idat.append((offset, length))
+    if ihdr is None:
+        raise InputError(f"{path}: not a readable PNG image (no IHDR header)")
+    width, height, bits, colour, _, _, interlace = ihdr
+    if colour not in _PNG_CHANNELS or bits not in _PNG_DEPTHS[colour]:
+        raise InputError(f"{path}: not a readable PNG image (colour type {colour} with "
+                         f"{bits}-bit samples)")
+    if frames > 1:
+        raise InputError(f"{path}: an animated PNG of {frames} frames; expected one image")
+    channels = 3 if colour == 3 else _PNG_CHANNELS[colour]
+    _check_size(path, height, width, channels, expected_shape)
+    if bits == 16:
+        pixels = _decode_png16(f, path, width, height, colour, interlace, idat, trns)
+        top = 65535.0
+    else:
+        pixels = _decode_with_pillow(path, "PNG")
+        top = 255.0
     img = pixels[:, :, None] if pixels.ndim == 2 else pixels
+    if img.shape[:2] != (height, width):
+        raise InputError(f"{path}: not a readable PNG image (its pixels are not the "
+                         "size its header says)")
     if img.shape[-1] in (2, 4):  # grey + alpha, RGB + alpha
-        img = _drop_opaque_alpha(img, top, path)
-    return srgb_decode(img / top).astype(np.float32)
+        img = _opaque(img, top, path)
+    return img / top, 16 if bits == 16 else 8
 
 
-def _read_npy(path: Path) -> np.ndarray:
+def _decode_with_pillow(path: Path, fmt: str) -> np.ndarray:
+    """8-bit pixels (H, W, C) of a PNG or JPEG, by Pillow, of that format only."""
+    from PIL import Image
+
     try:
-        arr = np.load(path, allow_pickle=False)
-    except Exception as err:  # a broken or pickled file: ValueError, EOFError, ...
-        raise InputError(f"{path}: not a readable .npy array ({err})") from None
-    if not isinstance(arr, np.ndarray):
-        raise InputError(f"{path}: expected one array, got {type(arr).__name__}")
-    return _as_hwc(arr, path).astype(np.float32)
+        with warnings.catch_warnings():
+            # the size was checked from the header; Pillow's own guess is not needed
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path, formats=[fmt]) as im:
+                im.load()
+                mode = im.mode
+                if mode == "P" or mode == "PA":
+                    im = im.convert("RGBA" if "transparency" in im.info or mode == "PA"
+                                    else "RGB")
+                elif mode == "1":
+                    im = im.convert("L")
+                elif mode in ("L", "RGB") and "transparency" in im.info:
+                    im = im.convert("LA" if mode == "L" else "RGBA")
+                elif mode not in ("L", "LA", "RGB", "RGBA"):
+                    raise InputError(f"{path}: a {fmt} of mode {mode}; expected grey or "
+                                     "RGB")
+                return np.asarray(im)
+    except InputError:
+        raise
+    except Exception as err:  # Pillow raises many types for a broken file
+        raise InputError(f"{path}: not a readable {fmt} image ({_first_line(err)})") from None
+
+
+def _decode_png16(f, path: Path, width: int, height: int, colour: int, interlace: int,
+                  idat: list[tuple[int, int]], trns: bytes | None) -> np.ndarray:
+    """The pixels (H, W, C) uint16 of a 16-bit PNG (Pillow reads them as 8-bit):
+    inflated no further than the header's size allows, unfiltered row by row."""
+    channels = _PNG_CHANNELS[colour]
+    bpp = 2 * channels
+    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
+    shapes = [(-(-(height - y0) // dy), -(-(width - x0) // dx)) for x0, y0, dx, dy in passes]
+    sizes = [h * (1 + w * bpp) if h > 0 and w > 0 else 0 for h, w in shapes]
+    total = sum(sizes)
+    inflate = zlib.decompressobj()
+    raw = bytearray()
+    try:
+        for offset, length in idat:
+            f.seek(offset)
+            raw += inflate.decompress(f.read(length), total + 1 - len(raw))
+            if len(raw) > total:
+                break
+    except zlib.error as err:
+        raise InputError(f"{path}: not a readable PNG image ({err})") from None
+    if len(raw) != total:
+        raise InputError(f"{path}: not a readable PNG image ({len(raw)} bytes of pixel "
+                         f"data where its header says {total})")
+    image = np.zeros((height, width, channels), np.uint16)
+    start = 0
+    for (x0, y0, dx, dy), (h, w), size in zip(passes, shapes, sizes, strict=True):
+        if size == 0:
+            continue
+        rows = _unfilter(raw[start:start + size], h, w * bpp, bpp, path)
+        start += size
+        samples = rows.reshape(h, w, channels, 2).astype(np.uint16)
+        image[y0::dy, x0::dx] = (samples[..., 0] << 8) | samples[..., 1]
+    if trns is not None and colour in (0, 2) and len(trns) == 2 * channels:
+        key = np.frombuffer(trns, ">u2")
+        if np.any(np.all(image == key, axis=-1)):
+            raise InputError(f"{path}: the image has transparent pixels (its tRNS colour "
+                             "key); expected an opaque image")
+    return image
+
+
+def _unfilter(raw: bytes, height: int, row_bytes: int, bpp: int, path: Path) -> np.ndarray:
+    """PNG's per-row filters undone (the PNG specification, section 9): None, Up and
+    Sub vectorised; Average and Paeth, which depend on the byte to their left, a
+    loop per row."""
+    data = np.frombuffer(bytes(raw), np.uint8).reshape(height, row_bytes + 1)
+    out = np.empty((height, row_bytes), np.uint8)
+    prior = np.zeros(row_bytes, np.uint8)
+    for y in range(height):
+        kind, line = int(data[y, 0]), data[y, 1:]
+        if kind == 0:
+            row = line
+        elif kind == 1:
+            row = (np.cumsum(line.reshape(-1, bpp), axis=0, dtype=np.uint64) & 0xFF)
+            row = row.astype(np.uint8).reshape(-1)
+        elif kind == 2:
+            row = line + prior  # uint8: wraps modulo 256, as the filter does
+        elif kind in (3, 4):
+            row = _sequential(line.tolist(), prior.tolist(), bpp, kind)
+        else:
+            raise InputError(f"{path}: not a readable PNG image (row {y} has filter "
+                             f"type {kind})")
+        out[y] = row
+        prior = out[y]
+    return out
+
+
+def _sequential(line: list[int], up: list[int], bpp: int, kind: int) -> np.ndarray:
+    row = [0] * len(line)
+    for i, x in enumerate(line):
+        a = row[i - bpp] if i >= bpp else 0
+        b = up[i]
+        if kind == 3:
+            row[i] = (x + ((a + b) >> 1)) & 0xFF
+            continue
+        c = up[i - bpp] if i >= bpp else 0
+        p = a + b - c
+        pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+        row[i] = (x + (a if pa <= pb and pa <= pc else b if pb <= pc else c)) & 0xFF
+    return np.asarray(row, np.uint8)
+
+
+# ---- JPEG, NPY, EXR
+
+
+def _read_jpeg(f, path: Path, expected_shape) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        with Image.open(f, formats=["JPEG"]) as im:
+            width, height = im.size
+            bands = len(im.getbands())
+    except Exception as err:
+        raise InputError(f"{path}: not a readable JPEG image ({_first_line(err)})") from None
+    _check_size(path, height, width, bands, expected_shape)
+    pixels = _decode_with_pillow(path, "JPEG")
+    img = pixels[:, :, None] if pixels.ndim == 2 else pixels
+    return img / 255.0
+
+
+def _read_npy(f, path: Path, expected_shape) -> np.ndarray:
+    fmt = np.lib.format
+    try:
+        version = fmt.read_magic(f)
+        header = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, _, dtype = header(f)
+    except Exception as err:  # not an .npy file, or a header it cannot parse
+        raise InputError(f"{path}: not a readable .npy array ({_first_line(err)})") from None
+    if dtype.hasobject or dtype.kind not in "iuf":
+        raise InputError(f"{path}: expected an image of real numbers, got dtype {dtype}")
+    if len(shape) not in (2, 3):
+        raise InputError(f"{path}: expected an image of shape (height, width, C), "
+                         f"got shape {shape}")
+    _check_size(path, shape[0], shape[1], shape[2] if len(shape) == 3 else 1, expected_shape)
+    f.seek(0)
+    try:
+        arr = np.load(f, allow_pickle=False)
+    except Exception as err:  # a truncated file: ValueError, EOFError, ...
+        raise InputError(f"{path}: not a readable .npy array ({_first_line(err)})") from None
+    return _as_hwc(arr, path).astype(np.float64)
 
 
 _SPECTRAL = re.compile(r"^S(\d+)$")
 
 
-def _read_exr(path: Path) -> np.ndarray:
+def _read_exr(path: Path, expected_shape) -> np.ndarray:
     import OpenEXR
 
-    try:
-        with OpenEXR.File(str(path), separate_channels=True) as exr:
-            channels = {name: np.asarray(ch.pixels) for name, ch in exr.channels().items()}
-    except Exception as err:  # the binding raises RuntimeError with the library's text
-        raise InputError(f"{path}: not a readable EXR image ({err})") from None
+    def refuse(err: BaseException, printed: list[str]) -> InputError:
+        said = printed[0] if printed else _first_line(err)
+        said = said.removeprefix(f"{path}: ")
+        return InputError(f"{path}: not a readable EXR image ({said})")
+
+    error = None
+    with _library_output() as printed:
+        try:
+            with OpenEXR.File(str(path), header_only=True) as exr:
+                # read inside the block: the header is the open file's, emptied on close
+                parts = len(exr.parts)
+                header = exr.header()
+                storage = str(header.get("type", ""))
+                (x0, y0), (x1, y1) = (np.asarray(v).tolist() for v in header["dataWindow"])
+                n_channels = len(header.get("channels", ()))
+        except Exception as err:  # the binding raises RuntimeError with the library's text
+            error = err
+    if error is not None:
+        raise refuse(error, printed)
+    if parts != 1:
+        raise InputError(f"{path}: an EXR of {parts} parts; expected one image")
+    if "deep" in storage.lower():
+        raise InputError(f"{path}: a deep EXR; expected a flat image")
+    _check_size(path, int(y1) - int(y0) + 1, int(x1) - int(x0) + 1, n_channels,
+                expected_shape)
+    with _library_output() as printed:
+        try:
+            with OpenEXR.File(str(path), separate_channels=True) as exr:
+                channels = {name: np.asarray(ch.pixels)
+                            for name, ch in exr.channels().items()}
+        except Exception as err:
+            error = err
+    if error is not None:
+        raise refuse(error, printed)
     names = set(channels)
     if {"R", "G", "B"} <= names:
         order = ["R", "G", "B"] + (["A"] if "A" in names else [])
@@ -215,16 +538,18 @@ def _read_exr(path: Path) -> np.ndarray:
     else:
         raise InputError(f"{path}: expected EXR channels R, G, B or Y or S0, S1, ...; "
                          f"got {', '.join(sorted(names)) or 'none'}")
-    img = np.stack([channels[n].astype(np.float32) for n in order], axis=-1)
+    img = np.stack([channels[n].astype(np.float64) for n in order], axis=-1)
     if order[-1] == "A":
-        img = _drop_opaque_alpha(img, 1.0, path)
+        img = _opaque(img, 1.0, path)
     return img
 
 
 __all__ = [
     "IMAGE_EXTENSIONS",
+    "READ_EXTENSIONS",
     "check_image_path",
     "load_image",
+    "load_stored",
     "save_image",
     "srgb_decode",
     "srgb_encode",

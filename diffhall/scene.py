@@ -20,6 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .values import check_value
+
 
 class InputError(ValueError):
     """Bad input from a user (a file, an image, a command-line argument).
@@ -170,9 +172,22 @@ class Scene(eqx.Module):
         return where(self)[index]
 
     def set(self, path: str, value: Any) -> Scene:
-        """A copy of the scene with the value at ``path`` replaced; works on traced values."""
+        """A copy of the scene with the value at ``path`` replaced; works on traced values.
+
+        A concrete value is checked as the scene file reader checks it (same rules and
+        words, :mod:`diffhall.values`): a NaN, a k outside [0, 1], a radius <= 0, a
+        string or a boolean raise :class:`SceneError`. Traced values (under ``jit``,
+        ``grad``, ``vmap``) pass unchecked: they are not known yet.
+        """
         where, index = _locate(self, path)
         old = where(self)
+        if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(value)):
+            try:
+                check_value(path, value, old.dtype)
+            except ValueError as err:
+                text = str(err)
+                raise SceneError(f"{path}{text}" if text.startswith("[") else
+                                 f"{path}: {text}") from None
         value = jnp.asarray(value, dtype=old.dtype)
         target_shape = old[index].shape
         if value.shape != target_shape:

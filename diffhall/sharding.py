@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 import os
+import socket
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -25,6 +27,10 @@ from .scene import InputError
 
 PIXEL_AXIS = "pixels"
 """The name of the mesh axis that :func:`make_mesh` splits pixels over."""
+
+DEFAULT_TIMEOUT = 300
+"""Seconds a process waits for the coordinator and the others (the processes of a job
+may start minutes apart)."""
 
 COORDINATOR_ENV = "JAX_COORDINATOR_ADDRESS"
 NUM_PROCESSES_ENV = "JAX_NUM_PROCESSES"
@@ -165,7 +171,7 @@ def initialize_distributed(
     num_processes: int | None = None,
     process_id: int | None = None,
     *,
-    initialization_timeout: int = 300,
+    initialization_timeout: float = DEFAULT_TIMEOUT,
 ) -> None:
     """Join this process to a multi-process JAX run (``jax.distributed.initialize``).
 
@@ -173,17 +179,52 @@ def initialize_distributed(
     ``jax.devices()`` lists the devices of all processes and :func:`make_mesh` spans
     them. Arguments as in :func:`distributed_settings`. On CPU the processes
     exchange data through JAX's CPU collectives (gloo by default).
-    Raises :class:`diffhall.InputError` when the settings are incomplete or wrong.
+    Raises :class:`diffhall.InputError` when the settings are incomplete or wrong, and
+    when a process other than 0 gets no answer from the coordinator within
+    ``initialization_timeout`` seconds (JAX itself would end the process with a
+    crash report, or wait silently).
     """
     settings = distributed_settings(coordinator_address, num_processes, process_id)
+    if settings["coordinator_address"] is not None and settings["process_id"] not in (None, 0):
+        wait_for_coordinator(settings["coordinator_address"], initialization_timeout)
     try:
-        jax.distributed.initialize(**settings, initialization_timeout=initialization_timeout)
+        jax.distributed.initialize(**settings, initialization_timeout=int(
+            math.ceil(initialization_timeout)))
     except ValueError as err:  # JAX's word for settings it could not complete
         raise InputError(
             f"distributed setup: {_first_line(err)} (give the coordinator HOST:PORT, the "
             f"number of processes and this process's id, or set {COORDINATOR_ENV}, "
             f"{NUM_PROCESSES_ENV} and {PROCESS_ID_ENV}, or run under SLURM or Open MPI)"
         ) from None
+
+
+def wait_for_coordinator(address: str, timeout: float) -> None:
+    """Return once a TCP connection to ``address`` (HOST:PORT) succeeds; raise
+    :class:`diffhall.InputError` naming the address if the host is unknown or nothing
+    answers within ``timeout`` seconds."""
+    host, _, port = address.rpartition(":")
+    host = host.strip("[]")  # an IPv6 address in brackets
+    try:
+        places = socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as err:
+        raise InputError(f"coordinator {address}: unknown host {host!r} "
+                         f"({getattr(err, 'strerror', None) or err})") from None
+    deadline = time.monotonic() + timeout
+    while True:
+        for family, kind, proto, _, where in places:
+            left = deadline - time.monotonic()
+            with socket.socket(family, kind, proto) as s:
+                s.settimeout(max(0.1, min(2.0, left)))
+                try:
+                    s.connect(where)
+                    return
+                except OSError:
+                    pass
+        if time.monotonic() >= deadline:
+            raise InputError(
+                f"coordinator {address}: no answer within {timeout:g} s (is process 0 "
+                "running there, and the port open? --coordinator-timeout sets the wait)")
+        time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
 
 
 def cluster_detected() -> bool:
@@ -216,6 +257,10 @@ def add_distributed_arguments(parser: Any) -> None:
     group.add_argument("--process-id", metavar="I", type=int,
                        help=f"this process's id, 0 to N-1 (default: ${PROCESS_ID_ENV} or "
                             "the cluster's)")
+    group.add_argument("--coordinator-timeout", metavar="SECONDS", type=_seconds,
+                       default=DEFAULT_TIMEOUT,
+                       help="how long to wait for the coordinator and the other processes "
+                            f"(default: {DEFAULT_TIMEOUT})")
 
 
 def mesh_from_arguments(args: Any) -> Mesh | None:
@@ -231,8 +276,21 @@ def mesh_from_arguments(args: Any) -> Mesh | None:
         return None
     settings = distributed_settings(args.coordinator, args.num_processes, args.process_id)
     if any(v is not None for v in settings.values()) or cluster_detected():
-        initialize_distributed(**settings)
+        initialize_distributed(**settings, initialization_timeout=getattr(
+            args, "coordinator_timeout", DEFAULT_TIMEOUT))
     return make_mesh()
+
+
+def _seconds(text: str) -> float:
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not 0 < value <= 86400:
+        raise argparse.ArgumentTypeError(f"expected seconds from 0 to 86400, got {text}")
+    return value
 
 
 def is_writer() -> bool:
@@ -259,4 +317,5 @@ __all__ = [
     "replicate",
     "sharded_tile_size",
     "to_host",
+    "wait_for_coordinator",
 ]

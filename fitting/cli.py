@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 import diffhall as dh
-from diffhall import sharding
+from diffhall import limits, sharding
+from diffhall.outputs import check_output, check_outputs, together, write_text
 
-from ._atomic import check_writable, write_text
 from ._fit import SOLVERS, fit
 from ._result import format_value
 
@@ -54,6 +54,9 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    if value > limits.INT32_MAX:  # the solver counts steps in 32 bits
+        raise argparse.ArgumentTypeError(f"expected an integer from 1 to {limits.INT32_MAX}, "
+                                         f"got {value}")
     return value
 
 
@@ -78,6 +81,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--save-scene", metavar="FITTED.toml", help="write the fitted scene file")
     p.add_argument("--plot", metavar="FIT.png",
                    help="write a figure: target, fit, |difference|, loss per step")
+    limits.add_force_argument(p)
     sharding.add_distributed_arguments(p)
     p.set_defaults(func=fit_command)
 
@@ -110,8 +114,10 @@ def _targets(scene: dh.Scene, specs: list[str]) -> dict[str, np.ndarray]:
                 f"(cameras: {', '.join(names)})")
         if camera in out:
             raise dh.InputError(f"--target {spec}: camera {camera!r} has two targets")
-        img = dh.load_image(image)  # InputError naming the file when unreadable
         cam = scene.cameras[names.index(camera)]
+        # the header's size is checked before decoding; InputError naming the file
+        img = dh.load_image(image, expected_shape=(cam.height, cam.width))
+        limits.check_target_values(img, f"--target {spec}")
         expected = (cam.height, cam.width, scene.n_channels)
         if img.shape != expected:
             raise dh.InputError(
@@ -122,37 +128,50 @@ def _targets(scene: dh.Scene, specs: list[str]) -> dict[str, np.ndarray]:
     return out
 
 
+def _inputs(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """The files a fit reads, as (what, path), for :func:`diffhall.outputs.check_outputs`:
+    a ``CAMERA=IMAGE`` target counts both ways (the whole text may be a file name)."""
+    out = [("the scene file", args.scene)]
+    for spec in args.target:
+        out += [(f"the target {spec}", p) for p in {spec, spec.partition("=")[2]} if p]
+    return out
+
+
 def _print_result(result) -> None:
     print(result.summary())
 
 
 def fit_command(args: argparse.Namespace) -> int:
     """``diffhall fit``: load, check every input and output, fit, write the outputs."""
-    mesh = sharding.mesh_from_arguments(args)  # joins other processes before any JAX work
-    scene = dh.load_scene(args.scene)
-    output = check_writable(args.output, "-o")
-    save_scene = check_writable(args.save_scene, "--save-scene") if args.save_scene else None
-    plot = check_writable(args.plot, "--plot") if args.plot else None
+    # every output against every input and each other, before any work
+    output, save_scene, plot = check_outputs(
+        [("-o", args.output), ("--save-scene", args.save_scene), ("--plot", args.plot)],
+        _inputs(args))
     if plot is not None and plot.suffix.lower() not in (".png", ".pdf", ".svg"):
         raise dh.InputError(f"--plot {plot}: expected a .png, .pdf or .svg file name")
-    targets = _targets(scene, args.target)
+    mesh = sharding.mesh_from_arguments(args)  # joins other processes before any JAX work
+    scene = dh.load_scene(args.scene)
     for path in args.free:
         try:
             scene.get(path)
         except dh.SceneError as err:
             raise dh.SceneError(f"--free {path}: {err}") from None
+    limits.check_fit(scene, len(args.target), args.free, force=args.force)
+    targets = _targets(scene, args.target)
     result = fit(scene, targets, args.free, solver=args.solver, max_steps=args.max_steps,
                  mesh=mesh)
     if not sharding.is_writer():
         return 0
+    limits.check_fit_result(result)
     _print_result(result)
-    write_text(output, result.to_json())
-    if save_scene is not None:
-        dh.save_scene(result.scene, save_scene)
-    if plot is not None:
-        from .plot import plot_fit
+    with together():  # all of the outputs, or none
+        write_text(output, result.to_json())
+        if save_scene is not None:
+            dh.save_scene(result.scene, save_scene)
+        if plot is not None:
+            from .plot import plot_fit
 
-        plot_fit(result, targets, plot)
+            plot_fit(result, targets, plot)
     if not result.converged:
         print(f"warning: the fit did not converge: {result.message}", file=sys.stderr)
     return 0
@@ -192,6 +211,8 @@ def demo_command(args: argparse.Namespace) -> int:
     folder = Path(args.output_dir)
     if folder.exists() and not folder.is_dir():
         raise dh.InputError(f"--output-dir {folder}: exists and is not a folder")
+    # a folder that can take the files, or be made: checked before the work
+    check_output(folder / "result.json" if folder.is_dir() else folder, "--output-dir")
     truth = demo_scene()
     start = _perturbed(truth)
     target = np.asarray(dh.render(truth))
@@ -222,12 +243,13 @@ def demo_command(args: argparse.Namespace) -> int:
 
     from .plot import plot_fit
 
-    dh.save_image(folder / "target.png", target)
-    dh.save_image(folder / "start.png", np.asarray(dh.render(start)))
-    dh.save_image(folder / "fitted.png", np.asarray(dh.render(result.scene)))
-    plot_fit(result, target, folder / "fit.png")
-    write_text(folder / "result.json", result.to_json())
-    dh.save_scene(result.scene, folder / "fitted.toml")
+    with together():
+        dh.save_image(folder / "target.png", target)
+        dh.save_image(folder / "start.png", np.asarray(dh.render(start)))
+        dh.save_image(folder / "fitted.png", np.asarray(dh.render(result.scene)))
+        plot_fit(result, target, folder / "fit.png")
+        write_text(folder / "result.json", result.to_json())
+        dh.save_scene(result.scene, folder / "fitted.toml")
     print(f"\nwrote target.png, start.png, fitted.png, fit.png, result.json and "
           f"fitted.toml to {folder}/")
     return 0

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 import diffhall as dh
-from diffhall.io import atomic_path
+from diffhall.outputs import atomic_path
 
 from ._result import FitResult, format_value
 

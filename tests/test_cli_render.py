@@ -243,7 +243,7 @@ def test_subprocess_unwritable_output(tiny, tmp_path):
     result = _run("render", str(tiny), "-o", str(tmp_path / "no" / "out.png"), cwd=tmp_path)
     assert result.returncode == 2
     assert result.stderr.splitlines() == [
-        f"diffhall: cannot write {tmp_path / 'no' / 'out.png'}: the folder "
+        f"diffhall: -o {tmp_path / 'no' / 'out.png'}: the folder "
         f"{tmp_path / 'no'} does not exist"
     ]
     assert not (tmp_path / "no").exists()

@@ -128,8 +128,8 @@ def test_unreadable_files_are_input_errors(tmp_path, name):
 def test_load_errors(tmp_path):
     with pytest.raises(dh.InputError, match="no such image file"):
         dh.load_image(tmp_path / "missing.exr")
-    with pytest.raises(dh.InputError, match=r"unknown image type \('\.jpg'\)"):
-        dh.load_image(tmp_path / "photo.jpg")
+    with pytest.raises(dh.InputError, match=r"unknown image type \('\.bmp'\)"):
+        dh.load_image(tmp_path / "photo.bmp")
     np.save(tmp_path / "vector.npy", np.zeros(5))
     with pytest.raises(dh.InputError, match=r"shape \(height, width, C\)"):
         dh.load_image(tmp_path / "vector.npy")

@@ -207,7 +207,22 @@ def test_load_from_path_and_dict(tmp_path, valid):
     assert_same_scene(dh.load_scene(path), valid)
     assert_same_scene(dh.load_scene(str(path)), valid)
     assert_same_scene(dh.load_scene(tomllib.loads(VALID)), valid)
-    assert_same_scene(dh.load_scene(VALID), valid)  # a string with line breaks is TOML
+
+
+def test_load_scene_takes_paths_and_loads_scene_text(tmp_path, monkeypatch):
+    """A str given to load_scene is always a path (untrusted text never opens a file
+    it names); the message says to use loads_scene for text."""
+    with pytest.raises(dh.SceneError, match="no such scene file .*use loads_scene"):
+        dh.load_scene(VALID)
+    with pytest.raises(TypeError, match="loads_scene"):
+        dh.load_scene(VALID.encode())
+    with pytest.raises(TypeError, match="load_scene"):
+        dh.loads_scene(tmp_path)
+    # a one-line string naming a file is that file, even when it is not TOML
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "notes").write_text("secret = [1, 2]\n")
+    with pytest.raises(dh.SceneError, match=r"^notes:1: secret: unknown key"):
+        dh.load_scene("notes")
 
 
 @pytest.mark.parametrize("path", sorted(SCENES.glob("*.toml")), ids=lambda p: p.name)

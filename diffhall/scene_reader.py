@@ -1,37 +1,34 @@
-"""Scene files (docs/scene_file.md): TOML in, a validated :class:`~diffhall.Scene` out, and back.
+"""Scene files read (docs/scene_file.md): TOML in, a validated :class:`~diffhall.Scene` out.
 
 Every refusal is a :class:`~diffhall.SceneError` whose message reads
 ``FILE:LINE: KEY: what was expected, got what`` (``LINE`` where it can be found),
 so that a user can go straight to the mistake. Nothing is built until the whole
-file has been checked.
+file has been checked. The rules for each value are :mod:`diffhall.values`'s, which
+:meth:`diffhall.Scene.set` applies too.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
 import math
 import os
 import re
-import tempfile
 import tomllib
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
 
+from . import values
 from .scene import (
-    MATERIAL_COLOURS,
     MATERIAL_FIELDS,
-    MATERIAL_SCALARS,
-    InputError,
     Scene,
     SceneError,
     make_camera,
     make_scene,
 )
+from .values import Rule, describe
 
 ETA_NAMES: dict[str, float] = {
     "vacuum": 1.0,
@@ -51,34 +48,46 @@ _TOP_KEYS = ("render", "camera", "cameras", "ambient", "medium", "lights", "mate
              "objects")
 _CAMERA_KEYS = ("eye", "look_at", "up", "fov", "width", "height")
 _LARGEST_INT = 2**31 - 1  # sizes, depth and spp beyond this are typos, not scenes
+MAX_SCENE_BYTES = 16 * 2**20
+"""The largest scene file read: scene files are hand-sized text (large data such as
+images live in files of their own), so anything bigger is a wrong path, and reading
+stops there (a path such as /dev/zero never ends)."""
 
 Path_ = tuple[str | int, ...]
-
 
 # ------------------------------------------------------------------------ public API
 
 
 def load_scene(source: str | os.PathLike | Mapping[str, Any]) -> Scene:
-    """A scene from a TOML file (a path), TOML text, or the dict ``tomllib`` would give.
+    """A scene from a TOML file (a path: a ``str`` or ``os.PathLike``) or from the dict
+    ``tomllib`` would give. For TOML text use :func:`loads_scene`.
 
-    A string holding a line break is TOML text (no file name has one); any other
-    string is a path. Raises :class:`~diffhall.SceneError` naming the file, key,
-    line and what was expected for anything docs/scene_file.md refuses. Floats are JAX's
-    default dtype (float64 under ``jax_enable_x64``).
+    Raises :class:`~diffhall.SceneError` naming the file, key, line and what was
+    expected for anything docs/scene_file.md refuses. Floats are JAX's default dtype
+    (float64 under ``jax_enable_x64``).
     """
     if isinstance(source, Mapping):
         return _Reader("<dict>", None).scene(source)
-    if isinstance(source, str) and "\n" in source:
-        return loads_scene(source)
+    if not isinstance(source, str | os.PathLike):
+        raise TypeError(f"load_scene takes a path (str or os.PathLike) or a dict, got "
+                        f"{type(source).__name__}; for TOML text use loads_scene")
+    if isinstance(source, str) and ("\n" in source or "=" in source or "[" in source) \
+            and not os.path.exists(source):
+        raise SceneError(f"{describe(source)}: no such scene file (load_scene takes a "
+                         "path; for TOML text use loads_scene)")
     path = Path(source)
     try:
-        raw = path.read_bytes()
+        with open(path, "rb") as f:
+            raw = f.read(MAX_SCENE_BYTES + 1)
     except FileNotFoundError:
         raise SceneError(f"{path}: no such scene file") from None
     except IsADirectoryError:
         raise SceneError(f"{path}: is a folder, expected a scene file (.toml)") from None
     except OSError as err:
         raise SceneError(f"{path}: cannot read the scene file ({err.strerror})") from None
+    if len(raw) > MAX_SCENE_BYTES:
+        raise SceneError(f"{path}: larger than {MAX_SCENE_BYTES // 2**20} MiB; a scene "
+                         "file is TOML text (docs/scene_file.md)")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as err:
@@ -90,6 +99,9 @@ def load_scene(source: str | os.PathLike | Mapping[str, Any]) -> Scene:
 
 def loads_scene(text: str, *, filename: str = "<string>") -> Scene:
     """A scene from TOML text; ``filename`` is the name its error messages use."""
+    if not isinstance(text, str):
+        raise TypeError(f"loads_scene takes TOML text (a str), got {type(text).__name__}; "
+                        "for a file use load_scene")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -101,83 +113,14 @@ def loads_scene(text: str, *, filename: str = "<string>") -> Scene:
                 f"{filename}:{where[1]}:{where[2]}: TOML syntax error: {message}"
             ) from None
         raise SceneError(f"{filename}: TOML syntax error: {message}") from None
-    return _Reader(filename, _key_lines(text)).scene(data)
-
-
-def dumps_scene(scene: Scene) -> str:
-    """The TOML text of ``scene``; :func:`loads_scene` reads it back to the same scene."""
-    return _write_toml(scene)
-
-
-def save_scene(scene: Scene, path: str | os.PathLike) -> None:
-    """Write ``scene`` as a TOML file that :func:`load_scene` reads back to the same scene.
-
-    The text is checked by loading it before anything is written (a scene whose
-    values a file may not hold, e.g. k_dr = 1.2 after an unconstrained edit, is
-    refused with :class:`~diffhall.SceneError`); the file is written whole or not at all.
-    """
-    text = dumps_scene(scene)
+    except RecursionError:
+        raise SceneError(f"{filename}: arrays or tables nested too deeply to read; a "
+                         "scene nests a few levels at most") from None
     try:
-        loads_scene(text, filename=str(path))
-    except SceneError as err:
-        raise SceneError(f"not saving {path}: {err}") from None
-    atomic_write(path, text.encode("utf-8"))
-
-
-# --------------------------------------------------------------------- atomic writes
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """A temporary path in ``path``'s folder that becomes ``path`` if the block succeeds.
-
-    A rename within one folder is atomic, so readers see the old file or the new
-    one, never part of one; on any error the temporary file is removed and an
-    existing ``path`` is left as it was.
-    """
-    path = Path(path)
-    folder = path.parent
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder, expected a file name to write")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
-                                   dir=folder)
-    except FileNotFoundError:
-        raise InputError(f"cannot write {path}: the folder {folder} does not exist") from None
-    except NotADirectoryError:
-        raise InputError(f"cannot write {path}: {folder} is not a folder") from None
-    except PermissionError:
-        raise InputError(f"cannot write {path}: no permission to write in {folder}") from None
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        # mkstemp makes the file private (0600); give it the mode a plain open() would
-        try:
-            mode = path.stat().st_mode & 0o777
-        except FileNotFoundError:
-            mode = 0o666 & ~_umask()
-        os.chmod(tmp_path, mode)
-        os.replace(tmp_path, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
-        raise
-
-
-def atomic_write(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+        return _Reader(filename, _key_lines(text)).scene(data)
+    except RecursionError:
+        raise SceneError(f"{filename}: values nested too deeply; a scene nests a few "
+                         "levels at most") from None
 
 
 # --------------------------------------------------------------------- line numbers
@@ -249,23 +192,8 @@ def _key_lines(text: str) -> dict[Path_, int]:
 # --------------------------------------------------------------------------- reading
 
 
-def _describe(value: Any) -> str:
-    """A value as the user wrote it, shortened for a message."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        text = repr(value)
-    elif isinstance(value, Mapping):
-        text = "a table"
-    else:
-        text = repr(value) if not isinstance(value, list | tuple) else str(list(value))
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(
-        value, bool | np.bool_
-    )
+_describe = describe
+_is_number = values.is_number
 
 
 def _is_list(value: Any) -> bool:
@@ -279,7 +207,6 @@ class _Reader:
         self.filename = filename
         self.lines = lines or {}
         self.dtype = jnp.result_type(float)
-        self.largest = float(np.finfo(self.dtype).max)
         self.C: int | None = None  # the colour length, set by the first colour read
         self.C_from: str = ""
 
@@ -310,25 +237,11 @@ class _Reader:
 
     # ---- values
 
-    def number(self, value: Any, path: Path_, *, low: float | None = None,
-               low_open: bool = False, high: float | None = None, what: str = "") -> float:
-        expected = what or _range_text(low, low_open, high)
-        if not _is_number(value):
-            raise self.error(path, f"expected {expected}, got {_describe(value)}")
+    def number(self, value: Any, path: Path_, rule: Rule) -> float:
         try:
-            x = float(value)
-        except OverflowError:
-            x = math.inf
-        if not math.isfinite(x) or abs(x) > self.largest:
-            raise self.error(
-                path, f"expected a finite number ({self.dtype.name}), got {_describe(value)}"
-            )
-        x = float(np.asarray(x, dtype=self.dtype))
-        if (low is not None and (x < low or (low_open and x == low))) or (
-            high is not None and x > high
-        ):
-            raise self.error(path, f"expected {expected}, got {_describe(value)}")
-        return x
+            return values.check_number(value, rule, self.dtype)
+        except ValueError as err:
+            raise self.error(path, str(err)) from None
 
     def integer(self, value: Any, path: Path_, *, low: int) -> int:
         if not isinstance(value, int | np.integer) or isinstance(value, bool | np.bool_):
@@ -344,12 +257,12 @@ class _Reader:
             raise self.error(
                 path, f"expected a list of {length} numbers, got {_describe(value)}"
             )
-        return [self.number(v, (*path, i), what="a number") for i, v in enumerate(value)]
+        return [self.number(v, (*path, i), values.COORDINATE) for i, v in enumerate(value)]
 
     def colour(self, value: Any, path: Path_) -> float | list[float]:
         """A colour: a list of C numbers >= 0, or one number for a grey."""
         if _is_number(value):
-            return self.number(value, path, low=0.0, what="a colour (numbers >= 0)")
+            return self.number(value, path, values.GREY)
         if not _is_list(value) or not value:
             raise self.error(path, f"expected a colour (a list of numbers >= 0), "
                                    f"got {_describe(value)}")
@@ -362,8 +275,7 @@ class _Reader:
                 f"expected a colour of length {self.C} (every colour in a scene has the "
                 f"length of the first one, {self.C_from}), got length {len(value)}",
             )
-        return [self.number(v, (*path, i), low=0.0, what="a colour channel >= 0")
-                for i, v in enumerate(value)]
+        return [self.number(v, (*path, i), values.CHANNEL) for i, v in enumerate(value)]
 
     def eta(self, value: Any, path: Path_) -> float:
         names = ", ".join(ETA_NAMES)
@@ -372,8 +284,8 @@ class _Reader:
                 raise self.error(path, f"unknown refractive index name {value!r} "
                                        f"(expected a number > 0 or one of: {names})")
             return ETA_NAMES[value]
-        return self.number(value, path, low=0.0, low_open=True,
-                           what=f"a number > 0 or one of: {names}")
+        return self.number(value, path, Rule(f"a number > 0 or one of: {names}", low=0.0,
+                                             low_open=True))
 
     def name(self, value: Any, path: Path_, what: str, *, digits: bool = True) -> str:
         if not isinstance(value, str) or not value:
@@ -455,10 +367,7 @@ class _Reader:
                               (*path, "look_at"))
         up = self.vector(cam.get("up", [0.0, 1.0, 0.0]), (*path, "up"))
         fov = self.number(self.required(cam, path, "fov", "the vertical field of view"),
-                          (*path, "fov"), what="a field of view in degrees, 0 < fov < 180")
-        if not 0.0 < fov < 180.0:
-            raise self.error((*path, "fov"),
-                             f"expected a field of view in degrees, 0 < fov < 180, got {fov}")
+                          (*path, "fov"), values.FOV)
         width = self.integer(self.required(cam, path, "width", "an integer >= 1"),
                              (*path, "width"), low=1)
         height = self.integer(self.required(cam, path, "height", "an integer >= 1"),
@@ -509,10 +418,10 @@ class _Reader:
             mat: dict[str, Any] = {}
             for f in ("k_dr", "k_sr", "k_st"):
                 if f in spec:
-                    mat[f] = self.number(spec[f], (*path, f), low=0.0, high=1.0)
+                    mat[f] = self.number(spec[f], (*path, f), values.COEFFICIENT)
             for f in ("n", "n_t"):
                 if f in spec:
-                    mat[f] = self.number(spec[f], (*path, f), low=0.0)
+                    mat[f] = self.number(spec[f], (*path, f), values.EXPONENT)
             if "eta" in spec:
                 mat["eta"] = self.eta(spec["eta"], (*path, "eta"))
             if "F_dr" in spec:
@@ -542,7 +451,7 @@ class _Reader:
                              f"expected a list of two colours, got {_describe(colors)}")
         colors = [self.colour(c, (*checker_path, "colors", i)) for i, c in enumerate(colors)]
         size = self.number(self.required(checker, checker_path, "size", "a cell size > 0"),
-                           (*checker_path, "size"), low=0.0, low_open=True)
+                           (*checker_path, "size"), values.POSITIVE)
         return {"checker": {"colors": colors, "size": size}}
 
     def objects(self, entries: Any, materials: Mapping[str, Any]) -> list[dict[str, Any]]:
@@ -572,7 +481,7 @@ class _Reader:
                                             (*path, "center"))
                 obj["radius"] = self.number(self.required(entry, path, "radius",
                                                           "a number > 0"),
-                                            (*path, "radius"), low=0.0, low_open=True)
+                                            (*path, "radius"), values.LENGTH)
             else:
                 obj["point"] = self.vector(self.required(entry, path, "point",
                                                          "a list of 3 numbers"),
@@ -595,98 +504,4 @@ def _sine(a: Any, b: Any) -> float:
     return float(np.linalg.norm(np.cross(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
-def _range_text(low: float | None, low_open: bool, high: float | None) -> str:
-    if low is not None and high is not None:
-        return f"a number in [{low:g}, {high:g}]"
-    if low is not None:
-        return f"a number {'>' if low_open else '>='} {low:g}"
-    return "a number"
-
-
-# --------------------------------------------------------------------------- writing
-
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_\-]+$")
-
-
-def _string(text: str) -> str:
-    # a JSON string is a valid TOML basic string (same escapes, \\uXXXX included)
-    return json.dumps(text, ensure_ascii=False)
-
-
-def _key(name: str) -> str:
-    return name if _BARE_KEY.match(name) else _string(name)
-
-
-def _float(x: Any) -> str:
-    """The shortest decimal that reads back to exactly ``x`` in ``x``'s own dtype."""
-    x = np.asarray(x)
-    text = str(x[()])
-    if np.asarray(float(text), dtype=x.dtype) != x:  # never seen; kept as a guarantee
-        text = repr(float(x))
-    if not any(c in text for c in ".eEn"):
-        text += ".0"
-    return text
-
-
-def _floats(values: Any) -> str:
-    values = np.asarray(values)
-    if values.ndim == 0:
-        return _float(values)
-    return "[" + ", ".join(_floats(v) for v in values) + "]"
-
-
-def _write_toml(scene: Scene) -> str:
-    out = ["# diffhall scene (docs/scene_file.md), written by diffhall.save_scene", ""]
-    out += ["[render]", f"depth = {scene.depth}", f"spp = {scene.spp}",
-            f"background = {_floats(scene.background)}", ""]
-    single = len(scene.cameras) == 1 and scene.cameras[0].name == "default"
-    for cam in scene.cameras:
-        out.append("[camera]" if single else "[[cameras]]")
-        if not single:
-            out.append(f"name = {_string(cam.name)}")
-        out += [f"eye = {_floats(cam.eye)}", f"look_at = {_floats(cam.look_at)}",
-                f"up = {_floats(cam.up)}", f"fov = {_float(cam.fov)}",
-                f"width = {cam.width}", f"height = {cam.height}", ""]
-    out += ["[ambient]", f"color = {_floats(scene.ambient)}", ""]
-    out += ["[medium]", f"eta = {_float(scene.medium.eta)}",
-            f"T = {_floats(scene.medium.T)}", ""]
-    for position, color in zip(np.asarray(scene.lights.position),
-                               np.asarray(scene.lights.color), strict=True):
-        out += ["[[lights]]", f"position = {_floats(position)}",
-                f"color = {_floats(color)}", ""]
-    m = scene.materials
-    for i, name in enumerate(m.names):
-        out.append(f"[materials.{_key(name)}]")
-        for f in MATERIAL_SCALARS:
-            out.append(f"{f} = {_float(getattr(m, f)[i])}")
-        if m.checker[i]:
-            out.append(f"F_dr = {{ checker = {{ colors = {_floats(m.F_dr[i])}, "
-                       f"size = {_float(m.checker_size[i])} }} }}")
-        else:
-            out.append(f"F_dr = {_floats(m.F_dr[i, 0])}")
-        for f in MATERIAL_COLOURS[1:]:
-            out.append(f"{f} = {_floats(getattr(m, f)[i])}")
-        out += [f"fresnel = \"{'dielectric' if m.dielectric[i] else 'constant'}\"", ""]
-    for kind, k in scene.objects:
-        out += ["[[objects]]", f'type = "{kind}"']
-        if kind == "sphere":
-            out += [f"center = {_floats(scene.spheres.center[k])}",
-                    f"radius = {_float(scene.spheres.radius[k])}",
-                    f"material = {_string(m.names[scene.spheres.material[k]])}"]
-        else:
-            out += [f"point = {_floats(scene.planes.point[k])}",
-                    f"normal = {_floats(scene.planes.normal[k])}",
-                    f"material = {_string(m.names[scene.planes.material[k]])}"]
-        out.append("")
-    return "\n".join(out)
-
-
-__all__ = [
-    "ETA_NAMES",
-    "atomic_path",
-    "atomic_write",
-    "dumps_scene",
-    "load_scene",
-    "loads_scene",
-    "save_scene",
-]
+__all__ = ["ETA_NAMES", "MAX_SCENE_BYTES", "load_scene", "loads_scene"]
