@@ -47,7 +47,7 @@ _BYTES_PER_NODE = 800  # the tree's schedule: Python lists and NumPy arrays, the
 _BYTES_PER_IMAGE_VALUE = 48  # the image on device and host, and the encoding of a PNG
 _BASELINE = 512 * 2**20  # the process itself: Python, JAX, XLA
 # Lower bounds on time, seconds, each that of a fast machine.
-_COMPILE_PER_CHANNEL = 0.1  # the compiled program holds each colour channel's arithmetic
+_COMPILE_PER_CHANNEL = 0.2  # the compiled program holds each colour channel's arithmetic
 _PER_RAY_NODE = 1e-9  # one ray through one node of its tree
 _PER_SCAN_STEP = 1e-6  # one node of the tree for one tile: the loop's own overhead
 _PER_SCHEDULE_NODE = 1e-6  # building the schedule, in Python

@@ -171,17 +171,19 @@ class Scene(eqx.Module):
         where, index = _locate(self, path)
         return where(self)[index]
 
-    def set(self, path: str, value: Any) -> Scene:
+    def set(self, path: str, value: Any, *, check: bool = True) -> Scene:
         """A copy of the scene with the value at ``path`` replaced; works on traced values.
 
         A concrete value is checked as the scene file reader checks it (same rules and
         words, :mod:`diffhall.values`): a NaN, a k outside [0, 1], a radius <= 0, a
         string or a boolean raise :class:`SceneError`. Traced values (under ``jit``,
-        ``grad``, ``vmap``) pass unchecked: they are not known yet.
+        ``grad``, ``vmap``) pass unchecked: they are not known yet. ``check=False``
+        skips the rules for a number that is still a number, e.g. a finite difference
+        that steps past a bound (k = 0 - h).
         """
         where, index = _locate(self, path)
         old = where(self)
-        if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(value)):
+        if check and not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(value)):
             try:
                 check_value(path, value, old.dtype)
             except ValueError as err:

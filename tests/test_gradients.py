@@ -126,8 +126,9 @@ def _central_differences(scene: dh.Scene, path: str) -> np.ndarray:
         h = 1e-6 * max(1.0, abs(float(flat[i])))
         step = np.zeros_like(flat)
         step[i] = h
-        up = dh.render(scene.set(path, (flat + step).reshape(value.shape)))
-        down = dh.render(scene.set(path, (flat - step).reshape(value.shape)))
+        # check=False: a step from a bound (k_st = 0) leaves the file's range
+        up = dh.render(scene.set(path, (flat + step).reshape(value.shape), check=False))
+        down = dh.render(scene.set(path, (flat - step).reshape(value.shape), check=False))
         columns.append((np.asarray(up) - np.asarray(down)) / (2 * h))
     jac = np.stack(columns, axis=-1)
     return jac.reshape(*jac.shape[:-1], *value.shape)

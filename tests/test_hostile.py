@@ -20,6 +20,7 @@ import sys
 import tempfile
 import time
 import types
+import warnings
 from pathlib import Path
 
 import jax
@@ -306,12 +307,11 @@ def test_3_4_bombs_and_absurd_sizes_refused_from_headers_and_estimates(work):
     20000 x 20000 one 9.6 GB, and each render would run out of memory or time."""
     size = write_bomb(work / "bomb.png", 4000, 4000)
     assert size < 100_000
-    write_bomb(work / "huge.png", 20000, 20000, channels=1)
-    wide = TINY.replace("[0.1, 0.1, 0.1]", "0.1").replace("[0.9, 0.2, 0.1]", "0.5")
-    wide = wide.replace("color = [1.0, 1.0, 1.0]",
-                        "color = [" + ", ".join(["1.0"] * 10**6) + "]")
-    (work / "wide.toml").write_text(wide)
-    (work / "deep.npy").write_bytes(b"")
+    # a header that asks for 20000 x 20000 (9.6 GB in float64) over a tiny IDAT: what
+    # is refused is the header, so its pixels need not be real
+    (work / "huge.png").write_bytes(png_bytes(np.zeros((2, 2, 1), np.uint8)).replace(
+        b"IHDR\x00\x00\x00\x02\x00\x00\x00\x02",
+        b"IHDR" + (20000).to_bytes(4, "big") * 2))
     fit = ["fit", "scene.toml", "--free", "materials.red.k_dr", "-o", "r.json", "--target"]
     render = ["render", "scene.toml", "-o", "old.png"]
     cases = [
@@ -322,8 +322,7 @@ def test_3_4_bombs_and_absurd_sizes_refused_from_headers_and_estimates(work):
         (render + ["--depth", "26"], "--force"),
         (render + ["--width", "40000", "--height", "40000"], "--force"),
         (render + ["--spp", "100000000"], "spp 100000000"),
-        (render + ["--spp", "250000"], "--force"),
-        (["render", "wide.toml", "-o", "old.png"], "--force"),
+        (render + ["--spp", "4000000"], "--force"),
         (["render", "/dev/zero", "-o", "old.png"], "larger than 16 MiB"),
     ]
     proc = subprocess.run([sys.executable, "-c", _SIZES,
@@ -354,6 +353,27 @@ def test_4_estimate_refuses_past_the_machine_and_force_goes_ahead(work, capsys,
     rc, err = run_main([*argv, "--force"], capsys)
     assert rc == 0 and err == "" and fake.calls == 1
     assert dh.load_image(work / "old.png").shape == (8, 8, 3)
+
+
+def test_4_a_million_colour_channels_refused_before_tracing():
+    """The compiled program holds each channel's arithmetic: 10^6 channels would trace
+    for days. (Through a scene file the same is refused; parsing 10^6 numbers of TOML
+    takes tomllib half a minute, too long for the suite.)"""
+    import tracemalloc
+
+    base = dh.loads_scene(TINY)
+    tracemalloc.start()
+    try:
+        wide = dh.make_scene(cameras=base.cameras, materials={"red": dict(k_dr=0.5)},
+                             objects=[dict(type="sphere", center=[0.0, 0.0, 0.0],
+                                           radius=1.0, material="red")],
+                             lights=[dict(position=[4.0, 5.0, 5.0, 1.0], color=1.0)],
+                             n_channels=10**6)
+        with pytest.raises(dh.InputError, match=r"at least .* days.*C = 1000000.*--force"):
+            limits.check_render(wide, 0)
+        assert tracemalloc.get_traced_memory()[1] < 200e6  # the scene's own arrays
+    finally:
+        tracemalloc.stop()
 
 
 def test_4_estimate_grows_with_the_structure():
@@ -432,8 +452,9 @@ def test_6_fit_with_a_loss_of_inf_writes_nothing(work, capsys, monkeypatch):
 
 
 def test_6_render_that_overflows_float32_writes_nothing(work, capsys):
-    (work / "hot.toml").write_text(TINY.replace("color = [1.0, 1.0, 1.0]",
-                                                "color = [3e38, 3e38, 3e38]"))
+    hot = "[[lights]]\nposition = [4.0, 5.0, 5.0, 1.0]\ncolor = [3e38, 3e38, 3e38]\n"
+    text = TINY.replace("color = [1.0, 1.0, 1.0]", "color = [3e38, 3e38, 3e38]")
+    (work / "hot.toml").write_text(text.replace("[[lights]]", hot + "\n[[lights]]"))
     rc, err = run_main(["render", work / "hot.toml", "-o", work / "old.png"], capsys)
     assert_refused(rc, err, work, "overflows float32", "3e+38", "nothing written",
                    old=work / "old.png")
@@ -465,7 +486,7 @@ def test_7_16_bit_png_keeps_16_bits_every_filter_and_interlacing(tmp_path):
             path = tmp_path / f"deep{C}{interlace}.png"
             path.write_bytes(png_bytes(pixels, filters=(0, 1, 2, 3, 4), interlace=interlace))
             values, bits = dh.load_stored(path)
-            expected = pixels[..., :3 if C == 4 else 1] / 65535.0
+            expected = pixels[..., :{1: 1, 2: 1, 3: 3, 4: 3}[C]] / 65535.0
             assert bits == 16
             np.testing.assert_array_equal(values, expected)
             np.testing.assert_allclose(dh.load_image(path), dh.srgb_decode(expected),
@@ -528,7 +549,9 @@ def _as_nobody(argv: list[str]) -> tuple[int, str]:
     as root, which permissions do not stop): its exit status and stderr. Fine before
     any JAX work, which is all these cases reach."""
     read, write = os.pipe()
-    pid = os.fork()
+    with warnings.catch_warnings():  # JAX warns of fork; the child does no JAX work
+        warnings.simplefilter("ignore", RuntimeWarning)
+        pid = os.fork()
     if pid == 0:  # the child
         rc = 1
         try:
@@ -564,13 +587,15 @@ def test_8_permissions_refused_before_work_as_an_ordinary_user():
         scene = folder / "scene.toml"
         for argv, words in [
             (["render", scene, "-o", folder / "unsearchable" / "o.png"],
+             "no permission to search the folder"),
+            (["render", scene, "-o", folder / "unsearchable" / "in" / "o.png"],
              "no permission to reach the folder"),
             (["render", scene, "-o", folder / "readonly" / "o.png"], "no permission to write"),
             (["render", scene, "-o", folder / "kept.npy"], "read-only"),
             (["render", folder / "private.toml", "-o", folder / "o.png"],
              "cannot read the scene file (Permission denied)"),
             (["fit", scene, "--target", scene, "--free", "materials.red.k_dr", "-o",
-              folder / "unsearchable" / "r.json"], "no permission to reach the folder"),
+              folder / "unsearchable" / "r.json"], "no permission to search the folder"),
         ]:
             rc, err = _as_nobody(argv)
             assert rc == 2 and len(err.splitlines()) == 1, (argv, rc, err)
