@@ -62,6 +62,10 @@ def check_output(path: PathLike, what: str = "") -> Path:
     path = Path(text)
     folder = path.parent
     named = _named(what, path)
+    path_max = _limit(Path(os.sep), "PC_PATH_MAX", 4096)
+    if len(os.fsencode(text)) + _RANDOM + 16 >= path_max:
+        raise InputError(f"{_named(what, Path(text[:40] + '...'))}: the path is longer than "
+                         f"the system allows ({path_max} bytes)")
     try:
         folder_stat = os.stat(folder)
     except FileNotFoundError:
@@ -70,8 +74,8 @@ def check_output(path: PathLike, what: str = "") -> Path:
         raise InputError(f"{named}: {_not_a_folder(folder)} is not a folder") from None
     except PermissionError:
         raise InputError(f"{named}: no permission to reach the folder {folder}") from None
-    except OSError as err:
-        raise InputError(f"{named}: {folder}: {err.strerror}") from None
+    except OSError as err:  # a name in the path too long, a loop of links, ...
+        raise InputError(f"{named}: {err.strerror}") from None
     if not stat.S_ISDIR(folder_stat.st_mode):
         raise InputError(f"{named}: {folder} is not a folder")
     if not os.access(folder, os.X_OK):
@@ -83,11 +87,6 @@ def check_output(path: PathLike, what: str = "") -> Path:
     if size > name_max:
         raise InputError(f"{named}: the file name is {size} bytes long; the file system "
                          f"allows {name_max}")
-    path_max = _limit(folder, "PC_PATH_MAX", 4096)
-    prefix, suffix = _temporary_parts(path.name, name_max)
-    if len(os.fsencode(str(folder / (prefix + "X" * _RANDOM + suffix)))) >= path_max:
-        raise InputError(f"{named}: the path is longer than the system allows "
-                         f"({path_max} bytes)")
     try:
         existing = os.stat(path)
     except FileNotFoundError:
