@@ -218,7 +218,7 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
     for the end of that block.
     """
     path = Path(path)
-    if path.is_dir():
+    if os.path.isdir(path):  # False, not an error, where the folder cannot be searched
         raise InputError(f"{path}: is a folder, expected a file name to write")
     tmp = _temporary(path)
     try:

@@ -185,8 +185,11 @@ def initialize_distributed(
     crash report, or wait silently).
     """
     settings = distributed_settings(coordinator_address, num_processes, process_id)
-    if settings["coordinator_address"] is not None and settings["process_id"] not in (None, 0):
-        wait_for_coordinator(settings["coordinator_address"], initialization_timeout)
+    address = settings["coordinator_address"]
+    if address is not None and settings["process_id"] not in (None, 0):
+        wait_for_coordinator(address, initialization_timeout)
+    elif address is not None and settings["process_id"] == 0:
+        _check_port_free(address)
     try:
         jax.distributed.initialize(**settings, initialization_timeout=int(
             math.ceil(initialization_timeout)))
@@ -225,6 +228,20 @@ def wait_for_coordinator(address: str, timeout: float) -> None:
                 f"coordinator {address}: no answer within {timeout:g} s (is process 0 "
                 "running there, and the port open? --coordinator-timeout sets the wait)")
         time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
+
+
+def _check_port_free(address: str) -> None:
+    """Process 0 serves the coordinator on ``address``'s port, on every interface:
+    refuse a port another program holds (JAX would end the process with a crash
+    report)."""
+    port = int(address.rpartition(":")[2])
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("", port))
+        except OSError as err:
+            raise InputError(f"coordinator {address}: process 0 cannot serve on port "
+                             f"{port} ({err.strerror})") from None
 
 
 def cluster_detected() -> bool:

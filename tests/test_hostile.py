@@ -694,6 +694,16 @@ def test_11_unreachable_coordinator_is_named_after_the_timeout(work, capsys, mon
     assert_refused(rc, err, work, f"coordinator 127.0.0.1:{port}: no answer within 1.5 s",
                    old=work / "old.png")
     assert 1.4 < took < 20 and fake.calls == 0
+    with socket.socket() as held:  # process 0 on a port another program holds
+        held.bind(("", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        rc, err = run_main(["render", work / "scene.toml", "-o", work / "old.png",
+                            "--distributed", "--coordinator", f"127.0.0.1:{port}",
+                            "--num-processes", "2", "--process-id", "0"], capsys)
+    assert_refused(rc, err, work, f"coordinator 127.0.0.1:{port}: process 0 cannot serve",
+                   old=work / "old.png")
+    assert fake.calls == 0
 
 
 # ------------------------------------------------------------------ the CLI, at random
