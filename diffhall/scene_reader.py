@@ -275,6 +275,16 @@ class _Reader:
                 f"expected a colour of length {self.C} (every colour in a scene has the "
                 f"length of the first one, {self.C_from}), got length {len(value)}",
             )
+        if len(value) > 16 and all(map(_is_number, value)):
+            # a spectrum of many channels: checked at once, one at a time only to word
+            # the message for the first refused
+            try:
+                array = np.asarray(value, dtype=np.float64)
+            except (OverflowError, TypeError, ValueError):
+                array = None
+            if array is not None and values.first_bad(array, values.CHANNEL,
+                                                      self.dtype) is None:
+                return array.astype(self.dtype).astype(np.float64).tolist()
         return [self.number(v, (*path, i), values.CHANNEL) for i, v in enumerate(value)]
 
     def eta(self, value: Any, path: Path_) -> float:

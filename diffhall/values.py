@@ -152,7 +152,7 @@ def check_value(path: str, value: Any, dtype: Any) -> None:
     rule = rule_of(path)
     flat = array.reshape(-1)
     numbers = flat.astype(np.float64) if array.dtype.kind == "f" else flat
-    bad = _first_bad(numbers, rule, dtype)
+    bad = first_bad(numbers, rule, dtype)
     if bad is not None:
         try:
             check_number(flat[bad].item(), rule, dtype)
@@ -174,7 +174,7 @@ def check_value(path: str, value: Any, dtype: Any) -> None:
         raise ValueError("is zero: expected a non-zero direction (the plane's outside)")
 
 
-def _first_bad(numbers: np.ndarray, rule: Rule, dtype: Any) -> int | None:
+def first_bad(numbers: np.ndarray, rule: Rule, dtype: Any) -> int | None:
     """The index of the first number ``rule`` refuses, or None; vectorised so that a
     large value (a texture) costs no Python loop."""
     x = np.asarray(numbers, dtype=np.float64)
@@ -190,4 +190,5 @@ def _first_bad(numbers: np.ndarray, rule: Rule, dtype: Any) -> int | None:
     return int(hits[0]) if hits.size else None
 
 
-__all__ = ["Rule", "check_number", "check_value", "describe", "geometry_limit", "rule_of"]
+__all__ = ["Rule", "check_number", "check_value", "describe", "first_bad", "geometry_limit",
+           "rule_of"]

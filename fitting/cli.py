@@ -211,8 +211,12 @@ def demo_command(args: argparse.Namespace) -> int:
     folder = Path(args.output_dir)
     if folder.exists() and not folder.is_dir():
         raise dh.InputError(f"--output-dir {folder}: exists and is not a folder")
-    # a folder that can take the files, or be made: checked before the work
-    check_output(folder / "result.json" if folder.is_dir() else folder, "--output-dir")
+    # a folder that can take the files, or be made (in its first existing parent):
+    # checked before the work
+    made = folder
+    while not made.parent.exists() and made.parent != made:
+        made = made.parent
+    check_output(folder / "result.json" if folder.is_dir() else made, "--output-dir")
     truth = demo_scene()
     start = _perturbed(truth)
     target = np.asarray(dh.render(truth))
