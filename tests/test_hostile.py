@@ -357,8 +357,8 @@ def test_4_estimate_refuses_past_the_machine_and_force_goes_ahead(work, capsys,
 
 def test_4_a_million_colour_channels_refused_before_tracing():
     """The compiled program holds each channel's arithmetic: 10^6 channels would trace
-    for days. (Through a scene file the same is refused; parsing 10^6 numbers of TOML
-    takes tomllib half a minute, too long for the suite.)"""
+    for days. (Through a scene file the same is refused, but tomllib's parsing of 10^6
+    numbers is too slow for the suite.)"""
     import tracemalloc
 
     base = dh.loads_scene(TINY)
