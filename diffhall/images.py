@@ -276,60 +276,42 @@ def _first_line(err: BaseException) -> str:
 
 # ---- PNG
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples per pixel
-_PNG_DEPTHS = {0: (1, 2, 4, 8, 16), 2: (8, 16), 3: (1, 2, 4, 8), 4: (8, 16), 6: (8, 16)}
-# Adam7: (x0, y0, dx, dy) of each pass
-_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2),
-          (0, 1, 1, 2))
-
-
-def _png_chunks(f, path: Path) -> Iterator[tuple[bytes, int, int]]:
-    """(type, data offset, length) of each chunk up to IEND; the caller may read the
-    data before asking for the next."""
-    while True:
-        head = f.read(8)
-        if len(head) < 8:
-            raise InputError(f"{path}: not a readable PNG image (it ends before its "
-                             "IEND chunk)")
-        length, kind = struct.unpack(">I4s", head)
-        offset = f.tell()
-        yield kind, offset, length
-        if kind == b"IEND":
-            return
-        f.seek(offset + length + 4)  # the data and its CRC
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels once read
 
 
 def _read_png(f, path: Path, expected_shape) -> tuple[np.ndarray, int]:
-    if f.read(8) != _PNG_SIGNATURE:
-        raise InputError(f"{path}: not a readable PNG image (it does not start with the "
-                         "PNG signature)")
-    ihdr, frames, trns, idat = None, 1, None, []
-    for kind, offset, length in _png_chunks(f, path):
-        if kind == b"IHDR" and length == 13:
-            ihdr = struct.unpack(">IIBBBBB", f.read(13))
-        elif kind == b"acTL" and length == 8:
-            frames = struct.unpack(">II", f.read(8))[0]
-        elif kind == b"tRNS":
-            trns = f.read(length)
-        elif kind == b"IDAT":
-            idat.append((offset, length))
-    if ihdr is None:
+    # pypng reads the chunks before the pixels one at a time, so the size (IHDR) and an
+    # animation (acTL, which must come before the first IDAT) are known before anything
+    # is inflated; it also decodes 16-bit samples, which Pillow cuts to 8 bits.
+    import png
+
+    reader = png.Reader(file=f)
+    header, frames = None, 1
+    try:
+        reader.validate_signature()
+        while True:
+            kind, data = reader.chunk()
+            if kind == b"IHDR" and len(data) == 13:
+                header = struct.unpack(">IIBBBBB", data)
+            elif kind == b"acTL" and len(data) == 8:
+                frames = struct.unpack(">II", data)[0]
+            elif kind in (b"IDAT", b"IEND"):
+                break
+    except (png.Error, EOFError, struct.error, ValueError) as err:
+        raise InputError(f"{path}: not a readable PNG image ({_first_line(err)})") from None
+    if header is None:
         raise InputError(f"{path}: not a readable PNG image (no IHDR header)")
-    width, height, bits, colour, _, _, interlace = ihdr
-    if colour not in _PNG_CHANNELS or bits not in _PNG_DEPTHS[colour]:
-        raise InputError(f"{path}: not a readable PNG image (colour type {colour} with "
-                         f"{bits}-bit samples)")
+    width, height, bits, colour = header[:4]
+    if colour not in _PNG_CHANNELS:
+        raise InputError(f"{path}: not a readable PNG image (colour type {colour})")
     if frames > 1:
         raise InputError(f"{path}: an animated PNG of {frames} frames; expected one image")
-    channels = 3 if colour == 3 else _PNG_CHANNELS[colour]
-    _check_size(path, height, width, channels, expected_shape)
+    _check_size(path, height, width, _PNG_CHANNELS[colour], expected_shape)
     if bits == 16:
-        pixels = _decode_png16(f, path, width, height, colour, interlace, idat, trns)
-        top = 65535.0
+        f.seek(0)
+        pixels, top = _decode_png16(f, path)
     else:
-        pixels = _decode_with_pillow(path, "PNG")
-        top = 255.0
+        pixels, top = _decode_with_pillow(path, "PNG"), 255.0
     img = pixels[:, :, None] if pixels.ndim == 2 else pixels
     if img.shape[:2] != (height, width):
         raise InputError(f"{path}: not a readable PNG image (its pixels are not the "
@@ -367,85 +349,20 @@ def _decode_with_pillow(path: Path, fmt: str) -> np.ndarray:
         raise InputError(f"{path}: not a readable {fmt} image ({_first_line(err)})") from None
 
 
-def _decode_png16(f, path: Path, width: int, height: int, colour: int, interlace: int,
-                  idat: list[tuple[int, int]], trns: bytes | None) -> np.ndarray:
-    """The pixels (H, W, C) uint16 of a 16-bit PNG (Pillow reads them as 8-bit):
-    inflated no further than the header's size allows, unfiltered row by row."""
-    channels = _PNG_CHANNELS[colour]
-    bpp = 2 * channels
-    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
-    shapes = [(-(-(height - y0) // dy), -(-(width - x0) // dx)) for x0, y0, dx, dy in passes]
-    sizes = [h * (1 + w * bpp) if h > 0 and w > 0 else 0 for h, w in shapes]
-    total = sum(sizes)
-    inflate = zlib.decompressobj()
-    raw = bytearray()
+def _decode_png16(f, path: Path) -> tuple[np.ndarray, float]:
+    """The pixels (H, W, C) of a 16-bit PNG, by pypng, with a tRNS colour key as an
+    alpha channel; and the value of full scale (an sBIT chunk may lower it)."""
+    import png
+
     try:
-        for offset, length in idat:
-            f.seek(offset)
-            raw += inflate.decompress(f.read(length), total + 1 - len(raw))
-            if len(raw) > total:
-                break
-    except zlib.error as err:
-        raise InputError(f"{path}: not a readable PNG image ({err})") from None
-    if len(raw) != total:
-        raise InputError(f"{path}: not a readable PNG image ({len(raw)} bytes of pixel "
-                         f"data where its header says {total})")
-    image = np.zeros((height, width, channels), np.uint16)
-    start = 0
-    for (x0, y0, dx, dy), (h, w), size in zip(passes, shapes, sizes, strict=True):
-        if size == 0:
-            continue
-        rows = _unfilter(raw[start:start + size], h, w * bpp, bpp, path)
-        start += size
-        samples = rows.reshape(h, w, channels, 2).astype(np.uint16)
-        image[y0::dy, x0::dx] = (samples[..., 0] << 8) | samples[..., 1]
-    if trns is not None and colour in (0, 2) and len(trns) == 2 * channels:
-        key = np.frombuffer(trns, ">u2")
-        if np.any(np.all(image == key, axis=-1)):
-            raise InputError(f"{path}: the image has transparent pixels (its tRNS colour "
-                             "key); expected an opaque image")
-    return image
-
-
-def _unfilter(raw: bytes, height: int, row_bytes: int, bpp: int, path: Path) -> np.ndarray:
-    """PNG's per-row filters undone (the PNG specification, section 9): None, Up and
-    Sub vectorised; Average and Paeth, which depend on the byte to their left, a
-    loop per row."""
-    data = np.frombuffer(bytes(raw), np.uint8).reshape(height, row_bytes + 1)
-    out = np.empty((height, row_bytes), np.uint8)
-    prior = np.zeros(row_bytes, np.uint8)
-    for y in range(height):
-        kind, line = int(data[y, 0]), data[y, 1:]
-        if kind == 0:
-            row = line
-        elif kind == 1:
-            row = (np.cumsum(line.reshape(-1, bpp), axis=0, dtype=np.uint64) & 0xFF)
-            row = row.astype(np.uint8).reshape(-1)
-        elif kind == 2:
-            row = line + prior  # uint8: wraps modulo 256, as the filter does
-        elif kind in (3, 4):
-            row = _sequential(line.tolist(), prior.tolist(), bpp, kind)
-        else:
-            raise InputError(f"{path}: not a readable PNG image (row {y} has filter "
-                             f"type {kind})")
-        out[y] = row
-        prior = out[y]
-    return out
-
-
-def _sequential(line: list[int], up: list[int], bpp: int, kind: int) -> np.ndarray:
-    row = [0] * len(line)
-    for i, x in enumerate(line):
-        a = row[i - bpp] if i >= bpp else 0
-        b = up[i]
-        if kind == 3:
-            row[i] = (x + ((a + b) >> 1)) & 0xFF
-            continue
-        c = up[i - bpp] if i >= bpp else 0
-        p = a + b - c
-        pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
-        row[i] = (x + (a if pa <= pb and pa <= pc else b if pb <= pc else c)) & 0xFF
-    return np.asarray(row, np.uint8)
+        width, height, rows, info = png.Reader(file=f).asDirect()
+        pixels = np.array([np.asarray(row, np.uint16) for row in rows])
+    except (png.Error, EOFError, ValueError, zlib.error) as err:
+        raise InputError(f"{path}: not a readable PNG image ({_first_line(err)})") from None
+    if pixels.shape != (height, width * info["planes"]):
+        raise InputError(f"{path}: not a readable PNG image (its pixels are not the "
+                         "size its header says)")
+    return pixels.reshape(height, width, info["planes"]), float(2 ** info["bitdepth"] - 1)
 
 
 # ---- JPEG, NPY, EXR

@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from pngs import png_bytes, write_bomb
+from pngs import lying_png, png_bytes, write_bomb
 
 import diffhall as dh
 from diffhall import cli, limits
@@ -309,9 +309,7 @@ def test_3_4_bombs_and_absurd_sizes_refused_from_headers_and_estimates(work):
     assert size < 100_000
     # a header that asks for 20000 x 20000 (9.6 GB in float64) over a tiny IDAT: what
     # is refused is the header, so its pixels need not be real
-    (work / "huge.png").write_bytes(png_bytes(np.zeros((2, 2, 1), np.uint8)).replace(
-        b"IHDR\x00\x00\x00\x02\x00\x00\x00\x02",
-        b"IHDR" + (20000).to_bytes(4, "big") * 2))
+    (work / "huge.png").write_bytes(lying_png(20000, 20000))
     fit = ["fit", "scene.toml", "--free", "materials.red.k_dr", "-o", "r.json", "--target"]
     render = ["render", "scene.toml", "-o", "old.png"]
     cases = [
@@ -476,7 +474,7 @@ def test_6_geometry_that_would_vanish_in_float32_is_refused(edit, key):
 # --------------------------------------------- 7. images that are not what they claim
 
 
-def test_7_16_bit_png_keeps_16_bits_every_filter_and_interlacing(tmp_path):
+def test_7_16_bit_png_keeps_16_bits_grey_rgb_alpha_and_interlaced(tmp_path):
     rng = np.random.default_rng(7)
     for C in (1, 2, 3, 4):
         pixels = rng.integers(0, 65536, (9, 11, C), dtype=np.uint16)
@@ -484,7 +482,7 @@ def test_7_16_bit_png_keeps_16_bits_every_filter_and_interlacing(tmp_path):
             pixels[..., -1] = 65535  # opaque alpha
         for interlace in (False, True):
             path = tmp_path / f"deep{C}{interlace}.png"
-            path.write_bytes(png_bytes(pixels, filters=(0, 1, 2, 3, 4), interlace=interlace))
+            path.write_bytes(png_bytes(pixels, interlace=interlace))
             values, bits = dh.load_stored(path)
             expected = pixels[..., :{1: 1, 2: 1, 3: 3, 4: 3}[C]] / 65535.0
             assert bits == 16
@@ -492,7 +490,7 @@ def test_7_16_bit_png_keeps_16_bits_every_filter_and_interlacing(tmp_path):
             np.testing.assert_allclose(dh.load_image(path), dh.srgb_decode(expected),
                                        rtol=1e-6)
     eight = rng.integers(0, 256, (5, 4, 3), dtype=np.uint8)
-    (tmp_path / "eight.png").write_bytes(png_bytes(eight, filters=(4, 3)))
+    (tmp_path / "eight.png").write_bytes(png_bytes(eight))
     values, bits = dh.load_stored(tmp_path / "eight.png")
     assert bits == 8
     np.testing.assert_array_equal(values, eight / 255.0)
@@ -514,9 +512,7 @@ def test_7_animated_disguised_and_lying_images_refused(tmp_path):
         dh.load_image(tmp_path / "fake.jpg")
     values, bits = dh.load_stored(tmp_path / "photo.jpg")
     assert bits == 8 and values.shape == (4, 4, 3) and values[..., 0].min() > 0.9
-    lying = png_bytes(np.zeros((2, 2, 3), np.uint8)).replace(
-        b"IHDR\x00\x00\x00\x02\x00\x00\x00\x02", b"IHDR\x00\x00\x00\x03\x00\x00\x00\x02")
-    (tmp_path / "lying.png").write_bytes(lying)
+    (tmp_path / "lying.png").write_bytes(lying_png(3, 2))
     with pytest.raises(dh.InputError, match="lying.png: not a readable PNG"):
         dh.load_image(tmp_path / "lying.png")
 
