@@ -28,7 +28,7 @@ import diffhall as dh
 from diffhall.compiler import COMPILER_OPTIONS
 from diffhall.sharding import to_host
 
-from . import _params
+from . import _camera, _loss, _params, _targets
 from ._progress import default_progress, progress_bar
 from ._result import FitResult
 from ._uncertainty import Identifiability, identifiability, standard_errors
@@ -53,22 +53,30 @@ def make_solver(name: str, *, rtol: float, atol: float) -> Any:
 
 
 class Residuals(eqx.Module):
-    """fn(y, args): the renders of every target view minus the targets, flattened."""
+    """fn(y, args): each target view's residuals, flattened and concatenated: the
+    render through the view's camera (gains, response) minus the stored values, 0 at
+    pixels not fitted, rewritten for a robust loss (fitting/_camera.py, _loss.py)."""
 
     params: tuple[_params.Parameter, ...] = eqx.field(static=True)
     cameras: tuple[int, ...] = eqx.field(static=True)  # camera index of each target
     mesh: Any = eqx.field(static=True, default=None)  # devices to split pixels over, or None
+    views: tuple[_camera.ViewModel, ...] = eqx.field(static=True, default=())
+    loss: _loss.Loss = eqx.field(static=True, default=_loss.Loss())
 
     def scene(self, y: Mapping[str, Array], args: tuple) -> dh.Scene:
         scene, _, theta0 = args
         return _params.apply(scene, self.params, y, theta0)
 
     def __call__(self, y: Mapping[str, Array], args: tuple) -> tuple[Array, None]:
-        _, targets, _ = args
+        base, targets, theta0 = args
         scene = self.scene(y, args)
-        parts = [(dh.render(scene, cam, mesh=self.mesh) - target).ravel()
-                 for cam, target in zip(self.cameras, targets)]
-        return jnp.concatenate(parts), None
+        theta = _params.physical_values(base, self.params, y, theta0)
+        parts = []
+        for cam, target, view in zip(self.cameras, targets, self.views):
+            g = _camera.gain(view, theta, scene.n_channels, scene.ambient.dtype)
+            image = dh.render(scene, cam, mesh=self.mesh)
+            parts.append(_camera.compare(view, image, g, target).ravel())
+        return self.loss.residuals(jnp.concatenate(parts)), None
 
 
 class _HalfSumOfSquares(eqx.Module):
@@ -187,46 +195,6 @@ def _reported(params, scene, y, theta0):
     return values(flat), jax.jacfwd(values)(flat)
 
 
-# --------------------------------------------------------------------------- targets
-
-
-def _check_targets(
-    scene: dh.Scene, targets: Any
-) -> tuple[tuple[int, ...], tuple[Array, ...]]:
-    """(camera indices, images) from one image or a mapping camera name -> image."""
-    if isinstance(targets, Mapping):
-        items = list(targets.items())
-        if not items:
-            raise dh.InputError("targets: no target image given")
-    else:
-        items = [(None, targets)]
-    cameras, images = [], []
-    dtype = scene.ambient.dtype
-    for name, image in items:
-        index = scene.camera_index(name)  # SceneError naming an unknown camera
-        camera = scene.cameras[index]
-        label = f"target for camera {camera.name!r}"
-        try:
-            array = np.asarray(image, dtype=float)
-        except (TypeError, ValueError):
-            raise dh.InputError(f"{label}: expected an image array (H, W, C)") from None
-        if array.ndim == 2 and scene.n_channels == 1:
-            array = array[:, :, None]
-        expected = (camera.height, camera.width, scene.n_channels)
-        if array.shape != expected:
-            raise dh.InputError(
-                f"{label}: expected an image of shape {expected} (height, width, channels "
-                f"of the camera and scene), got shape {array.shape}"
-            )
-        if not np.all(np.isfinite(array)):
-            raise dh.InputError(f"{label}: the image has non-finite values (NaN or Inf)")
-        if index in cameras:
-            raise dh.InputError(f"{label}: given twice")
-        cameras.append(index)
-        images.append(jnp.asarray(array, dtype=dtype))
-    return tuple(cameras), tuple(images)
-
-
 # ------------------------------------------------------------------------------ fit
 
 
@@ -241,6 +209,10 @@ def fit(
     atol: float = 1e-6,
     progress: bool | None = None,
     mesh: Any = None,
+    camera: Mapping[str, bool] | None = None,
+    response: str | Mapping[str, str] | None = None,
+    masks: Any = None,
+    loss: str = "l2",
 ) -> FitResult:
     """Fit the parameters ``free`` of ``scene`` so that its renders match ``targets``.
 
@@ -255,6 +227,15 @@ def fit(
     (:func:`diffhall.sharding.make_mesh`) splits every view's pixels, so the residuals
     and the Jacobian's rows, over its devices.
 
+    Camera images (docs/photographs.md): ``camera={"exposure": True,
+    "white_balance": True}`` fits each view's gains; ``response`` (``"linear"``,
+    ``"srgb"``, ``"gamma:G"``, or camera name -> one of them) is the curve applied to
+    the render before it is compared with the target (default: ``srgb`` for integer
+    targets, uint8 or uint16 as stored in a PNG or JPEG, whose clipped pixels are left
+    out; ``linear`` for float ones); ``masks`` is one mask (H, W) or camera name ->
+    mask, nonzero where pixels are fitted; ``loss`` is ``"l2"``, ``"huber:D"`` or
+    ``"cauchy:D"`` (fitting/_loss.py).
+
     Parameters the images do not determine at the start (their Jacobian columns are
     zero, or a combination of them is) are held at their start values, named in
     ``FitResult.undetermined`` and given no std_err.
@@ -267,14 +248,22 @@ def fit(
         raise dh.InputError(f"max_steps: expected an integer >= 1, got {max_steps}")
     max_steps = int(max_steps)
     started = time.perf_counter()
-    cameras, images = _check_targets(scene, targets)
-    params = _params.build_parameters(scene, free)
+    prepared = _targets.prepare(scene, targets, response=response, masks=masks)
+    cameras, images = prepared.cameras, prepared.targets
+    loss_fn = _loss.parse_loss(loss)
+    exposure, white_balance = _camera.parse_camera(camera)
+    params = _params.build_parameters(scene, free) + _params.camera_parameters(
+        scene, prepared.names, exposure=exposure, white_balance=white_balance)
+    views = tuple(_camera.ViewModel(
+        cam, name, curve, _camera.exposure_path(name) if exposure else None,
+        _camera.white_balance_path(name) if white_balance else None)
+        for cam, name, curve in zip(cameras, prepared.names, prepared.responses))
     theta0 = _params.start_values(scene, params)
     args = (scene, images, theta0)
     renders = jacobians = 0
 
     # which coordinates the images determine, from the Jacobian at the start
-    fn = Residuals(params, cameras, mesh)
+    fn = Residuals(params, cameras, mesh, views, loss_fn)
     y0 = _params.initial_y(scene, params, theta0)
     _, J0 = _jacobian(fn, y0, args)
     renders, jacobians = renders + 1, jacobians + 1
@@ -284,7 +273,7 @@ def fit(
         # a parameter held whole is at its start value in ``scene`` already: leaving it
         # out of the residuals keeps their structure that of the fit without it
         active = tuple(p for p in params if p.fitted)
-        fn = Residuals(active, cameras, mesh)
+        fn = Residuals(active, cameras, mesh, views, loss_fn)
         args = (scene, images, {p.name: theta0[p.name] for p in active})
         y0 = _params.initial_y(scene, active, theta0)
 
@@ -306,7 +295,9 @@ def fit(
             _BARS.pop(token, None)
             bar.close()
         # a step that met non-finite residuals has no loss to record
-        history = [float(v) for v in np.asarray(hist)[:steps] if np.isfinite(v)]
+        # the solver's mean runs over pixels not fitted too (their residuals are 0)
+        scale = float(jax.eval_shape(fn, y0, args)[0].shape[0]) / prepared.n_residuals
+        history = [scale * float(v) for v in np.asarray(hist)[:steps] if np.isfinite(v)]
         renders, jacobians = renders + steps, jacobians + steps
         converged = bool(terminate) and result == optx.RESULTS.successful
         message = optx.RESULTS[result] or "converged"
@@ -330,7 +321,8 @@ def fit(
     else:
         values = ravel_pytree(_params.reported_values(scene, params, y, theta0))[0]
         G = np.zeros((values.shape[0], 0), dtype=values.dtype)
-    std = standard_errors(residual, J, np.asarray(G), index, end_check)
+    std = standard_errors(residual, J, np.asarray(G), index, end_check,
+                          m=prepared.n_residuals)
     result_values, result_std = _by_path(params, scene, values, std)
     undetermined = []
     for check in (start_check, end_check):
@@ -339,19 +331,25 @@ def fit(
             if label not in undetermined:
                 undetermined.append(label)
             _blank(result_std, path, flat)
-    notes = _params.product_notes(params) + start_check.notes + [
-        f"{n} (at the solution: its value there is not reliable)" for n in end_check.notes]
+    notes = _params.product_notes(params) + _params.gauge_notes(scene, params) + \
+        start_check.notes + [f"{n} (at the solution: its value there is not reliable)"
+                             for n in end_check.notes]
+    notes += [n for n in [loss_fn.std_err_note()] if n]
+    camera_result, gauge = _camera_results(params, scene, result_values, result_std)
     param_history = _param_history(params, scene, y_history, len(history), theta0)
+    scene_paths = [path for p in params for path in p.paths if not _camera.is_camera_path(path)]
     fitted_scene = scene
     for path, value in result_values.items():  # in the reported gauge, max(F) = 1
+        if path not in scene_paths:
+            continue
         fitted_scene = fitted_scene.set(path, jnp.asarray(value, dtype=scene.ambient.dtype))
     return FitResult(
         scene=fitted_scene,
-        params=result_values,
-        std_err=result_std,
-        start={path: np.asarray(scene.get(path), dtype=float).tolist()
+        params={k: result_values[k] for k in scene_paths},
+        std_err={k: result_std[k] for k in scene_paths},
+        start={path: np.asarray(_params.value_of(scene, path), dtype=float).tolist()
                for p in params for path in p.paths},
-        loss=float(np.mean(residual**2)),
+        loss=float(np.sum(residual**2)) / prepared.n_residuals,
         steps=int(steps),
         converged=bool(converged),
         solver=solver,
@@ -364,7 +362,25 @@ def fit(
         jacobians=jacobians,
         singular_values=tuple(end_check.singular_values),
         wall_time=time.perf_counter() - started,
+        camera=camera_result,
+        gauge=gauge,
+        targets=prepared.info,
+        loss_function=loss_fn.label,
     )
+
+
+def _camera_results(params, scene, values, std):
+    """RESULT.json's "camera" (view -> gains and their std_err) and "gauge" entries."""
+    camera: dict[str, dict] = {}
+    for p in params:
+        if _camera.is_camera_path(p.name):
+            view, field = p.name[len("camera."):].rsplit(".", 1)
+            entry = camera.setdefault(view, {"std_err": {}})
+            entry[field] = values[p.name]
+            entry["std_err"][field] = std[p.name]
+    gauge = {name: {"value": values[name], "std_err": std[name]}
+             for name, _, _ in _params.gauge_products(scene, params)}
+    return camera, gauge
 
 
 def _coordinate_index(params: Sequence[_params.Parameter]) -> list[tuple[str, int, str]]:
@@ -393,7 +409,7 @@ def _param_history(params, scene, y_history, steps, theta0) -> dict[str, list]:
 
 def _by_path(params, scene, values, std):
     """Reported values and std_err by scene path, as floats or (nested) lists."""
-    shapes = {path: np.shape(scene.get(path)) for p in params for path in p.paths}
+    shapes = _params.reported_shapes(scene, params)
     out_values, out_std, offset = {}, {}, 0
     # ravel_pytree of a dict: keys in sorted order
     for path in sorted(shapes):
@@ -403,7 +419,7 @@ def _by_path(params, scene, values, std):
         out_std[path] = np.asarray(std[offset:offset + size], dtype=float).reshape(
             shapes[path]).tolist()
         offset += size
-    order = [path for p in params for path in p.paths]
+    order = list(shapes)
     return {k: out_values[k] for k in order}, {k: out_std[k] for k in order}
 
 

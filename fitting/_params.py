@@ -15,6 +15,13 @@ bounds (never a clip, which would zero the gradient at the bound):
 Where a fit frees both a k and its F colour (k_dr and F_dr, k_sr and F_sr, k_st and
 F_st) the images determine only the product k F: the fit moves the product
 (k = 1, F = k F during the fit) and reports it in the gauge max(F) = 1.
+
+A view's camera gains (``camera.VIEW.exposure``, ``camera.VIEW.white_balance``,
+fitting/_camera.py) are parameters like the others, bound ``positive``, starting at
+1; they set no scene value. Where they are fitted with a light's, the ambient's or
+an F colour, the images determine the product gain · colour better than either (in
+a scene lit by that light alone, only the product): it is reported too, as a gauge
+product ``camera.VIEW.white_balance*lights.0.color``.
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ import numpy as np
 from jaxtyping import Array
 
 import diffhall as dh
+
+from . import _camera
 
 PRODUCTS = (("k_dr", "F_dr"), ("k_sr", "F_sr"), ("k_st", "F_st"))
 """The (k, F) pairs whose product alone the images determine."""
@@ -69,6 +78,52 @@ class Parameter:
         label = self.name
         index = np.ndindex(*self.shape)
         return [f"{label}[{', '.join(map(str, i))}]" for i in index]
+
+
+def value_of(scene: dh.Scene, path: str) -> Array:
+    """The scene's value at ``path``; a camera gain's start value (1) for camera paths."""
+    if _camera.is_camera_path(path):
+        shape = () if path.endswith(".exposure") else (scene.n_channels,)
+        return jnp.ones(shape, scene.ambient.dtype)
+    return scene.get(path)
+
+
+def camera_parameters(
+    scene: dh.Scene, views: Sequence[str], *, exposure: bool, white_balance: bool
+) -> tuple[Parameter, ...]:
+    """The gains ``camera.VIEW.exposure`` / ``.white_balance`` of each view, if fitted."""
+    C = scene.n_channels
+    out = []
+    for view in views:
+        if exposure:
+            out.append(Parameter(_camera.exposure_path(view), (_camera.exposure_path(view),),
+                                 "positive", (), (0,)))
+        if white_balance:
+            fitted = tuple(i for i in range(C) if i != _camera.middle_channel(C))
+            path = _camera.white_balance_path(view)
+            out.append(Parameter(path, (path,), "positive", (C,), fitted))
+    return tuple(out)
+
+
+_GAUGE_COLOURS = ("color", "F_dr", "F_sr", "F_st")
+
+
+def gauge_products(scene: dh.Scene, params: Sequence[Parameter]) -> list[tuple]:
+    """(name, gain parameter names, colour parameter name) of each reported product."""
+    C = scene.n_channels
+    gains: dict[str, list[str]] = {}
+    for p in params:
+        if _camera.is_camera_path(p.name):
+            gains.setdefault(p.name.rsplit(".", 1)[0], []).append(p.name)
+    colours = [p for p in params if not _camera.is_camera_path(p.name)
+               and p.shape == (C,) and p.paths[-1].split(".")[-1] in _GAUGE_COLOURS
+               and (p.paths[-1].startswith(("lights.", "materials."))
+                    or p.name == "ambient.color")]
+    out = []
+    for prefix, names in gains.items():
+        label = prefix + "." + "*".join(n.rsplit(".", 1)[1] for n in names)
+        out += [(f"{label}*{p.name}", tuple(names), p.name) for p in colours]
+    return out
 
 
 def _bound(scene: dh.Scene, path: str) -> str:
@@ -192,7 +247,7 @@ def start_values(scene: dh.Scene, params: Sequence[Parameter]) -> dict[str, Arra
         if p.is_product:
             value = scene.get(p.paths[0]) * scene.get(p.paths[1])
         else:
-            value = scene.get(p.paths[0])
+            value = value_of(scene, p.paths[0])
         out[p.name] = jnp.ravel(value)
     return out
 
@@ -242,6 +297,8 @@ def apply(
     """The scene with every free parameter set from y (traceable)."""
     theta = physical_values(scene, params, y, theta0)
     for p in params:
+        if _camera.is_camera_path(p.name):
+            continue  # a gain of the view, applied to its render (fitting/_fit.py)
         value = theta[p.name].reshape(p.shape)
         if p.is_product:
             # only k F enters the image: carry the product in F, with k = 1
@@ -278,7 +335,21 @@ def reported_values(
             out[p.paths[1]] = jnp.where(k > 0, value / safe_k, jnp.ones_like(value))
         else:
             out[p.paths[0]] = value
+    dtype = scene.ambient.dtype
+    for name, gains, colour in gauge_products(scene, params):
+        g = jnp.ones((scene.n_channels,), dtype)
+        for gain in gains:
+            g = g * theta[gain]  # exposure (1,) or white balance (C,)
+        out[name] = g * theta[colour]
     return out
+
+
+def reported_shapes(scene: dh.Scene, params: Sequence[Parameter]) -> dict[str, tuple]:
+    """The shape of each value :func:`reported_values` returns, by its key."""
+    shapes = {path: tuple(np.shape(value_of(scene, path))) for p in params for path in p.paths}
+    for name, _, _ in gauge_products(scene, params):
+        shapes[name] = (scene.n_channels,)
+    return shapes
 
 
 def product_notes(params: Sequence[Parameter]) -> list[str]:
@@ -293,6 +364,14 @@ def product_notes(params: Sequence[Parameter]) -> list[str]:
                 f"it was fitted and is reported with max({F}) = 1"
             )
     return notes
+
+
+def gauge_notes(scene: dh.Scene, params: Sequence[Parameter]) -> list[str]:
+    """One line per gauge product of a camera gain and a colour, saying how it is reported."""
+    return [f"{' and '.join(gains)} with {colour}: the images determine their product "
+            "better than either (only it, where that colour alone lights or colours the "
+            f"view); it is reported as {name} under \"gauge\""
+            for name, gains, colour in gauge_products(scene, params)]
 
 
 def with_fitted(params: Sequence[Parameter], keep: Mapping[str, Sequence[int]]) -> tuple:

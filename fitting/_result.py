@@ -41,6 +41,13 @@ class FitResult(eqx.Module):
     jacobians: int  # Jacobians (or gradients, for BFGS) evaluated
     singular_values: tuple[float, ...]  # of the scaled Jacobian at the solution
     wall_time: float  # seconds, compiling included
+    # view -> {"exposure": e, "white_balance": [...], "std_err": {...}}, the gains fitted
+    camera: dict[str, dict] = eqx.field(default_factory=dict)
+    # gauge product name -> {"value": [...], "std_err": [...]} (a camera gain · a colour)
+    gauge: dict[str, dict] = eqx.field(default_factory=dict)
+    # view -> {"response", "pixels" fitted, "clipped", "masked", "channels"}
+    targets: dict[str, dict] = eqx.field(default_factory=dict)
+    loss_function: str = "l2"  # "l2", "huber:D" or "cauchy:D"
 
     def to_dict(self) -> dict[str, Any]:
         """docs/cli.md's RESULT.json as a dict, plus what the images do not determine."""
@@ -55,6 +62,10 @@ class FitResult(eqx.Module):
             "undetermined": list(self.undetermined),
             "notes": list(self.notes),
             "message": self.message,
+            "camera": self.camera,
+            "gauge": self.gauge,
+            "targets": self.targets,
+            "loss_function": self.loss_function,
         }
 
     def to_json(self) -> str:
@@ -68,6 +79,14 @@ class FitResult(eqx.Module):
         for path, value in self.params.items():
             std = self.std_err.get(path)
             lines.append(f"  {path} = {format_value(value)}  ± {format_value(std)}")
+        for view, gains in self.camera.items():
+            for field in ("exposure", "white_balance"):
+                if field in gains:
+                    lines.append(f"  camera.{view}.{field} = {format_value(gains[field])}  "
+                                 f"± {format_value(gains['std_err'][field])}")
+        for name, entry in self.gauge.items():
+            lines.append(f"  gauge {name} = {format_value(entry['value'])}  "
+                         f"± {format_value(entry['std_err'])}")
         for path in self.undetermined:
             lines.append(f"  undetermined: {path}")
         lines += [f"  note: {n}" for n in self.notes]

@@ -7,9 +7,11 @@ Both come from the Jacobian J (m residuals x p unconstrained coordinates):
   do not matter) has a singular value below ``rcond`` times the largest changes it
   no more than rounding does. Such a direction is frozen one coordinate at a time:
   the coordinate with the largest weight in it.
-- standard errors: sigma^2 = RSS / (m - p), cov(u) = sigma^2 (J^T J)^-1 on the
-  determined coordinates, carried to each reported value theta(u) by the delta method,
-  cov(theta) = G cov(u) G^T with G = d theta / d u.
+- a camera gain (``camera.VIEW....``) in such a direction is the coordinate held, so
+  that the scene's colours carry the product (reported as a gauge product).
+- standard errors: sigma^2 = RSS / (m - p), m the residuals fitted, cov(u) =
+  sigma^2 (J^T J)^-1 on the determined coordinates, carried to each reported value
+  theta(u) by the delta method, cov(theta) = G cov(u) G^T with G = d theta / d u.
 """
 
 from __future__ import annotations
@@ -66,13 +68,23 @@ def identifiability(
             break
         weights = np.abs(Vt[-1])
         worst = int(np.argmax(weights))
-        involved = [index[active[k]][2] for k in np.argsort(-weights) if weights[k] > 0.1]
+        order = [k for k in np.argsort(-weights) if weights[k] > 0.1]
+        involved = [index[active[k]][2] for k in order]
+        gains = [k for k in order if index[active[k]][0].startswith("camera.")]
+        if gains and len(gains) < len(order):
+            worst = gains[0]
         name, i, label = index[active[worst]]
         out.frozen.append((name, i, label))
-        out.notes.append(
-            f"only a combination of {', '.join(involved)} is determined by the images; "
-            f"{label} is held at its start value"
-        )
+        if gains and len(gains) < len(order):
+            out.notes.append(
+                f"only the product of {', '.join(involved)} is determined by the images; "
+                f"{label} is held at its start value and the product is reported under "
+                "\"gauge\"")
+        else:
+            out.notes.append(
+                f"only a combination of {', '.join(involved)} is determined by the images; "
+                f"{label} is held at its start value"
+            )
         del active[worst]
     return out
 
@@ -83,16 +95,20 @@ def standard_errors(
     G: np.ndarray,
     index: Sequence[tuple[str, int, str]],
     undetermined: Identifiability,
+    *,
+    m: int | None = None,
 ) -> np.ndarray:
     """The std_err of each reported value (G's rows); 0 where nothing is fitted.
 
     Coordinates in ``undetermined`` get no variance here; the caller reports them as
-    undetermined (no std_err) instead.
+    undetermined (no std_err) instead. ``m`` is the number of residuals fitted (J's
+    rows less those of pixels left out, which are zero), by default all of J's rows.
     """
     q = G.shape[0]
     if J is None or J.shape[1] == 0:
         return np.zeros((q,), dtype=G.dtype)
-    m, p = J.shape
+    rows, p = J.shape
+    m = rows if m is None else int(m)
     frozen = {(name, i) for name, i, _ in undetermined.frozen}
     det = [j for j, (name, i, _) in enumerate(index) if (name, i) not in frozen]
     cov = np.zeros((p, p), dtype=J.dtype)

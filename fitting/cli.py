@@ -18,6 +18,7 @@ import diffhall as dh
 from diffhall import limits, sharding
 from diffhall.outputs import check_output, check_outputs, together, write_text
 
+from . import _targets as camera_images
 from ._fit import SOLVERS, fit
 from ._result import format_value
 
@@ -82,6 +83,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--plot", metavar="FIT.png",
                    help="write a figure: target, fit, |difference|, loss per step")
     limits.add_force_argument(p)
+    camera_images.add_arguments(p)
     sharding.add_distributed_arguments(p)
     p.set_defaults(func=fit_command)
 
@@ -158,8 +160,9 @@ def fit_command(args: argparse.Namespace) -> int:
             raise dh.SceneError(f"--free {path}: {err}") from None
     limits.check_fit(scene, len(args.target), args.free, force=args.force)
     targets = _targets(scene, args.target)
-    result = fit(scene, targets, args.free, solver=args.solver, max_steps=args.max_steps,
-                 mesh=mesh)
+    stored = camera_images.from_arguments(scene, args)  # --response, --mask, --loss, ...
+    result = fit(scene, stored.pop("targets"), args.free, solver=args.solver,
+                 max_steps=args.max_steps, mesh=mesh, **stored)
     if not sharding.is_writer():
         return 0
     limits.check_fit_result(result)
