@@ -72,7 +72,12 @@ class Residuals(eqx.Module):
         scene = self.scene(y, args)
         theta = _params.physical_values(base, self.params, y, theta0)
         parts = []
-        for cam, target, view in zip(self.cameras, targets, self.views):
+        # without views: plain linear images, every pixel fitted (benchmarks/ build these)
+        views = self.views or tuple(_camera.ViewModel(c, "", _camera.Response("linear"),
+                                                      None, None) for c in self.cameras)
+        for cam, target, view in zip(self.cameras, targets, views):
+            if not isinstance(target, _camera.Target):
+                target = _camera.Target(target, jnp.ones((), target.dtype))
             g = _camera.gain(view, theta, scene.n_channels, scene.ambient.dtype)
             image = dh.render(scene, cam, mesh=self.mesh)
             parts.append(_camera.compare(view, image, g, target).ravel())
@@ -296,7 +301,7 @@ def fit(
             bar.close()
         # a step that met non-finite residuals has no loss to record
         # the solver's mean runs over pixels not fitted too (their residuals are 0)
-        scale = float(jax.eval_shape(fn, y0, args)[0].shape[0]) / prepared.n_residuals
+        scale = sum(int(t.values.size) for t in images) / prepared.n_residuals
         history = [scale * float(v) for v in np.asarray(hist)[:steps] if np.isfinite(v)]
         renders, jacobians = renders + steps, jacobians + steps
         converged = bool(terminate) and result == optx.RESULTS.successful

@@ -50,8 +50,10 @@ def _items(value: Any, names: list[str], what: str, scene: dh.Scene) -> dict[str
         return {name: value for name in names}
     out = {}
     for key, item in value.items():
-        index = scene.camera_index(key)
-        name = scene.cameras[index].name
+        try:
+            name = scene.cameras[scene.camera_index(key)].name
+        except dh.SceneError as err:
+            raise dh.InputError(f"{what}[{key!r}]: {err}") from None
         if name not in names:
             raise dh.InputError(f"{what}[{key!r}]: camera {name!r} has no target "
                                 f"(targets: {', '.join(names)})")
