@@ -8,7 +8,8 @@ to it as the residuals
 whose half sum of squares is exactly sum rho(r_i): the solvers' gradient is the
 robust loss's own, and their Gauss-Newton model J~^T J~ weights each pixel by
 (d r~ / d r)^2, which is 1 for small residuals and falls off for large ones (Huber:
-D / |r| beyond D; Cauchy: about D^2 / (r^2 log(r^2 / D^2)) far out). ``l2`` is
+D^2 / (2 D |r| - D^2) beyond D, about half the D / |r| of iteratively reweighted
+least squares; Cauchy: about D^2 / (r^2 log(r^2 / D^2)) far out). ``l2`` is
 rho(r) = r^2 / 2, r~ = r.
 
 - ``huber:D``: rho = r^2 / 2 for |r| <= D, D |r| - D^2 / 2 beyond;
