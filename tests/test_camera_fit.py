@@ -161,10 +161,13 @@ def test_white_balance_and_a_light_colour_report_their_product():
 # ------------------------------------------------------------------------ bad input
 
 
-def test_bad_camera_options_exit_2_naming_the_flag(tmp_path, capsys):
+@pytest.mark.parametrize("suffix", [".png", ".jpg"])
+def test_bad_camera_options_exit_2_naming_the_flag(tmp_path, capsys, suffix):
     small = tmp_path / "small.png"
     iio.imwrite(small, np.full((8, 8), 255, np.uint8))
-    base = ["fit", str(PHOTO / "start.toml"), "--target", str(PHOTO / "target.png"),
+    target = tmp_path / f"target{suffix}"
+    iio.imwrite(target, iio.imread(PHOTO / "target.png"))
+    base = ["fit", str(PHOTO / "start.toml"), "--target", str(target),
             "--free", "materials.clay.k_dr", "-o", str(tmp_path / "r.json")]
     cases = [
         (["--mask", str(small)], ["--mask", "8x8", "48x48"]),
@@ -251,6 +254,11 @@ def test_png_targets_are_read_as_stored_8_and_16_bit(tmp_path):
         assert prepared.n_residuals == 3 * info["pixels"]
         weight = np.asarray(prepared.targets[0].weight)[:, :, 0]
         np.testing.assert_array_equal(weight, ~clipped)
+    jpeg = tmp_path / "t.jpg"
+    iio.imwrite(jpeg, np.full((8, 8, 3), 128, np.uint8))
+    values, bits = load_stored(jpeg)
+    assert bits == 8 and values.shape == (8, 8, 3)
+    np.testing.assert_allclose(values, 128 / 255, atol=2 / 255)  # JPEG is lossy
     npy = tmp_path / "t.npy"
     np.save(npy, np.zeros((8, 8, 3), np.float32))
     assert load_stored(npy)[1] is None
