@@ -31,7 +31,11 @@ RESPONSES = ("linear", "srgb", "gamma:G")
 
 @dataclasses.dataclass(frozen=True)
 class Response:
-    """A camera response curve, linear radiance -> stored value (static)."""
+    """A camera response curve, linear radiance -> stored value.
+
+    The fit carries it as data (:meth:`as_array`, in :class:`Target`), not as part of
+    the compiled program: fits that differ only in their curves share one program.
+    """
 
     kind: str  # "linear", "srgb" or "gamma"
     gamma: float = 1.0
@@ -40,19 +44,26 @@ class Response:
     def label(self) -> str:
         return f"gamma:{self.gamma:g}" if self.kind == "gamma" else self.kind
 
+    def as_array(self, dtype) -> Array:
+        """(1 for srgb else 0, G; 1 for linear): the curve as :func:`respond` takes it."""
+        return jnp.asarray([float(self.kind == "srgb"), self.gamma], dtype)
+
     def __call__(self, x: Array) -> Array:
-        if self.kind == "linear":
-            return x
-        if self.kind == "srgb":
-            # both branches finite everywhere: the power's base is kept above the knee
-            power = 1.055 * jnp.power(jnp.maximum(x, 0.0031308), 1 / 2.4) - 0.055
-            return jnp.where(x <= 0.0031308, 12.92 * x, power)
-        # x^(1/G) has an infinite slope at 0 (black pixels, for G > 1): below GAMMA_KNEE
-        # the curve is the straight line through 0 meeting it at the knee
-        knee = jnp.asarray(GAMMA_KNEE, x.dtype)
-        at_knee = knee ** (1.0 / self.gamma)
-        power = jnp.power(jnp.maximum(x, knee), 1.0 / self.gamma)
-        return jnp.where(x <= knee, x * (at_knee / knee), power)
+        return respond(x, self.as_array(x.dtype))
+
+
+def respond(x: Array, curve: Array) -> Array:
+    """The response ``curve`` (:meth:`Response.as_array`) applied to linear values x."""
+    is_srgb, G = curve[0], curve[1]
+    # both branches finite everywhere: each power's base is kept above its knee
+    power = 1.055 * jnp.power(jnp.maximum(x, 0.0031308), 1 / 2.4) - 0.055
+    srgb = jnp.where(x <= 0.0031308, 12.92 * x, power)
+    # x^(1/G) has an infinite slope at 0 (black pixels, for G > 1): below GAMMA_KNEE
+    # the curve is the straight line through 0 meeting it at the knee
+    knee = jnp.asarray(GAMMA_KNEE, x.dtype)
+    gamma = jnp.where(x <= knee, x * (knee ** (1.0 / G) / knee),
+                      jnp.power(jnp.maximum(x, knee), 1.0 / G))
+    return jnp.where(is_srgb > 0, srgb, jnp.where(G == 1, x, gamma))
 
 
 GAMMA_KNEE = 1e-4
@@ -113,20 +124,21 @@ def middle_channel(n_channels: int) -> int:
 
 @dataclasses.dataclass(frozen=True)
 class ViewModel:
-    """How one target view is compared (static): its camera, gains and curve."""
+    """How one target view is compared (static): its camera and gains."""
 
     camera: int  # the scene's camera index
     name: str  # the camera's name
-    response: Response
     exposure: str | None  # the parameter name of its exposure, if fitted
     white_balance: str | None  # the parameter name of its white balance, if fitted
 
 
 class Target(eqx.Module):
-    """A view's stored values (H, W, C) and its pixel weights (H, W, 1): 1 fitted, 0 not."""
+    """A view's stored values (H, W, C), its pixel weights (H, W, 1): 1 fitted, 0 not,
+    and its response curve (:meth:`Response.as_array`)."""
 
     values: Array
     weight: Array
+    curve: Array
 
 
 def gain(view: ViewModel, theta: Mapping[str, Array], n_channels: int, dtype) -> Array:
@@ -141,7 +153,7 @@ def gain(view: ViewModel, theta: Mapping[str, Array], n_channels: int, dtype) ->
 
 def compare(view: ViewModel, render: Array, g: Array, target: Target) -> Array:
     """The weighted residual response(g · render) - stored, (H, W, C)."""
-    return (view.response(render * g) - target.values) * target.weight
+    return (respond(render * g, target.curve) - target.values) * target.weight
 
 
 def clipped_pixels(values: np.ndarray, top: float) -> np.ndarray:

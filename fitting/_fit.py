@@ -73,11 +73,12 @@ class Residuals(eqx.Module):
         theta = _params.physical_values(base, self.params, y, theta0)
         parts = []
         # without views: plain linear images, every pixel fitted (benchmarks/ build these)
-        views = self.views or tuple(_camera.ViewModel(c, "", _camera.Response("linear"),
-                                                      None, None) for c in self.cameras)
+        views = self.views or tuple(_camera.ViewModel(c, "", None, None)
+                                    for c in self.cameras)
         for cam, target, view in zip(self.cameras, targets, views):
             if not isinstance(target, _camera.Target):
-                target = _camera.Target(target, jnp.ones((), target.dtype))
+                linear = _camera.Response("linear").as_array(target.dtype)
+                target = _camera.Target(target, jnp.ones((), target.dtype), linear)
             g = _camera.gain(view, theta, scene.n_channels, scene.ambient.dtype)
             image = dh.render(scene, cam, mesh=self.mesh)
             parts.append(_camera.compare(view, image, g, target).ravel())
@@ -260,9 +261,9 @@ def fit(
     params = _params.build_parameters(scene, free) + _params.camera_parameters(
         scene, prepared.names, exposure=exposure, white_balance=white_balance)
     views = tuple(_camera.ViewModel(
-        cam, name, curve, _camera.exposure_path(name) if exposure else None,
+        cam, name, _camera.exposure_path(name) if exposure else None,
         _camera.white_balance_path(name) if white_balance else None)
-        for cam, name, curve in zip(cameras, prepared.names, prepared.responses))
+        for cam, name in zip(cameras, prepared.names))
     theta0 = _params.start_values(scene, params)
     args = (scene, images, theta0)
     renders = jacobians = 0

@@ -140,7 +140,7 @@ def prepare(
                                 f"({int(clipped.sum())} clipped, {int(masked.sum())} "
                                 "masked out)")
         prepared.append(Target(jnp.asarray(array, dtype),
-                               jnp.asarray(fitted[:, :, None], dtype)))
+                               jnp.asarray(fitted[:, :, None], dtype), curve.as_array(dtype)))
         responses.append(curve)
         info[name] = {"response": curve.label, "pixels": int(fitted.sum()),
                       "clipped": int(clipped.sum()), "masked": int((masked & ~clipped).sum()),

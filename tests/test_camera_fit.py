@@ -4,8 +4,8 @@ masks and robust losses.
 The fits share compiled programs: every fit of data/photo/ frees the same paths, so
 the ones with the camera's gains (the photo-like target, the clipped highlight) are
 one program and the ones without (the fit without the flags, the l2 fit with
-outliers) another; changing a target, a mask or which pixels are clipped changes
-data, not the program.
+outliers) another; changing a target, a mask, which pixels are clipped or the
+response curve changes data, not the program.
 """
 
 from __future__ import annotations
