@@ -1,10 +1,11 @@
-"""Every notebook in notebooks/ runs top to bottom, small and fast, without an error.
+"""Every notebook in notebooks/ runs top to bottom, as a reader runs it, without an error.
 
-The notebooks read their image size and ray-tree depth from the environment
-(``DIFFHALL_NOTEBOOK_SIZE``, ``DIFFHALL_NOTEBOOK_DEPTH``); here they run tiny and
-shallow so that the whole set stays inside the suite's time budget. Cells check
-what they show (terms summing to the render, derivatives agreeing, fits
-recovering), so a notebook that runs is also a notebook whose claims hold.
+Each runs once, at its default image size and ray-tree depth (the environment
+variables ``DIFFHALL_NOTEBOOK_SIZE`` and ``DIFFHALL_NOTEBOOK_DEPTH``, which a reader
+may set to make them smaller, are cleared here). Cells check what they show (terms
+summing to the render, the two modes of differentiation agreeing, fits recovering),
+so a notebook that runs is also a notebook whose claims hold at the size it is read
+at.
 """
 
 from __future__ import annotations
@@ -20,11 +21,8 @@ from nbclient import NotebookClient
 NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 
-TEST_ENV = {
-    "DIFFHALL_NOTEBOOK_SIZE": "24",
-    "DIFFHALL_NOTEBOOK_DEPTH": "2",
-    "MPLBACKEND": "module://matplotlib_inline.backend_inline",
-}
+TEST_ENV = {"MPLBACKEND": "module://matplotlib_inline.backend_inline"}
+SIZE_VARIABLES = ("DIFFHALL_NOTEBOOK_SIZE", "DIFFHALL_NOTEBOOK_DEPTH")
 TIME_LIMIT_S = 120.0  # per notebook, on a 2-core machine
 
 
@@ -51,9 +49,11 @@ def test_notebook_is_committed_without_outputs(path):
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(path, monkeypatch):
+def test_notebook_runs_at_its_default_size(path, monkeypatch):
     for key, value in TEST_ENV.items():
         monkeypatch.setenv(key, value)
+    for key in SIZE_VARIABLES:
+        monkeypatch.delenv(key, raising=False)
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(
         nb,
