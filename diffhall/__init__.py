@@ -7,6 +7,7 @@ from .derivatives import derivative_image, derivative_images
 from .display import diverging, image_grid, show, show_derivative, tonemap
 from .gradient import loss_and_grad, squared_error
 from .images import load_image, load_stored, save_image, srgb_decode, srgb_encode
+from .ray_tree import TERMS
 from .render import DEFAULT_TILE_SIZE, render, render_terms
 from .scene import (
     Camera,
@@ -23,7 +24,6 @@ from .scene import (
 )
 from .scene_reader import ETA_NAMES, load_scene, loads_scene
 from .scene_writer import dumps_scene, save_scene
-from .trace import TERMS
 
 __all__ = [
     "COMPILER_OPTIONS",

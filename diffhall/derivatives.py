@@ -43,9 +43,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from . import compiler
+from .fusion_barrier import forward_mode_only
 from .render import DEFAULT_TILE_SIZE, render
 from .scene import Scene, SceneError, _locate, leaf_indices, moves_rays
-from .stored import forward_only
 
 
 def _leaf_of(scene: Scene, path: str) -> int:
@@ -94,7 +94,7 @@ def _along_tangents(scene: Scene, shading: tuple, moving: tuple,
         return d_shading, d_moving
 
     # traced for forward mode alone: tangents are stored the faster, forward-only way
-    with forward_only():
+    with forward_mode_only():
         if not moving_leaves:
             _, d_shading = shaded(rays0)
             return d_shading, jnp.zeros((0, *d_shading.shape[1:]), d_shading.dtype)

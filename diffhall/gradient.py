@@ -6,7 +6,7 @@ transposes the tracer's scan as JAX does for any scan. When the loss is a mean o
 pixels of a per-pixel function — a mean squared error, a robust error —
 each tile's share of the loss and of the gradient can be computed together:
 :func:`loss_and_grad` renders each tile once, takes its loss and runs the tree
-backwards at once (:func:`diffhall.trace.trace_image_vjp`), and sums the tiles'
+backwards at once (:func:`diffhall.reverse_pass.trace_image_vjp`), and sums the tiles'
 gradients. Memory is one tile's, whatever the image size.
 """
 
@@ -24,8 +24,8 @@ from jaxtyping import Array, ArrayLike, Float
 from . import compiler
 from .camera import primary_directions
 from .render import DEFAULT_TILE_SIZE, _tile_points, tile_pixels
+from .reverse_pass import trace_image_vjp
 from .scene import Scene, SceneError, leaf_indices, moves_rays
-from .trace import trace_image_vjp
 from .vec import Vec3
 
 

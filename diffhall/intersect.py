@@ -17,8 +17,8 @@ import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Bool, Float, Int
 
+from .fusion_barrier import fusion_barrier
 from .safe import dot, safe_div, safe_normalize, safe_sqrt
-from .stored import computed_once
 from .vec import Vec3, select
 
 # Secondary and shadow rays start this far off the surface (docs/model.md).
@@ -102,8 +102,8 @@ def nearest_hit(prims: list[Primitive], o: Vec3, d: Vec3) -> Hit:
     hit = index >= 0
     # stored: the tangents below read them, and XLA would otherwise repeat the whole
     # search in each tangent's loop (for every row of jacfwd's batched tangents)
-    index, t_best = computed_once((index.astype(t_best.dtype), jnp.where(hit, t_best, 0.0)),
-                                  jnp.zeros_like(t_best) + d.x)
+    index, t_best = fusion_barrier((index.astype(t_best.dtype), jnp.where(hit, t_best, 0.0)),
+                                   jnp.zeros_like(t_best) + d.x)
     index = index.astype(int)
     at = hit_parameters(prims, index, t_best.dtype)
     t = _hit_distance(tuple(p.is_sphere for p in prims), t_best, index, o, d, at)
@@ -180,7 +180,7 @@ def _hit_distance_jvp(kinds, primals, tangents):
     # derivatives: stored once, tangents (jacfwd's batched ones too) are combined with
     # them by multiply-adds instead of re-deriving the roots per tangent
     _, pullback = jax.vjp(root, o, d, at)
-    partials = computed_once(pullback(jnp.ones_like(t)), t)
+    partials = fusion_barrier(pullback(jnp.ones_like(t)), t)
     terms = [g * x for g, x in zip(jax.tree.leaves(partials), jax.tree.leaves((do, dd, dat)))
              if not isinstance(x, SymbolicZero)]
     # the primal through _hit_distance again, so that outer derivatives (nested jvp,

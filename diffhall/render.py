@@ -17,10 +17,10 @@ import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
-from . import compiler, sharding, stored
+from . import compiler, fusion_barrier, sharding
 from .camera import primary_directions
+from .ray_tree import TERMS, trace_rays
 from .scene import Camera, Scene
-from .trace import TERMS, trace_rays
 from .vec import Vec3
 
 DEFAULT_TILE_SIZE = 4096
@@ -95,11 +95,12 @@ def _terms_flat(
 
 
 @functools.partial(compiler.jit, static_argnames=("camera", "tile_size", "progress", "mesh",
-                                                  "forward_only"))
+                                                  "forward_mode_only"))
 def _render(scene: Scene, camera: int, tile_size: int, progress=None, mesh=None,
-            forward_only: bool = False) -> Array:
-    # forward_only: stored.is_forward_only() where render was called, which decides how
-    # the trace stores tangents: a static argument, so each way has its own compilation
+            forward_mode_only: bool = False) -> Array:
+    # forward_mode_only: fusion_barrier.is_forward_mode_only() where render was called,
+    # which decides how the trace stores tangents: a static argument, so each way has
+    # its own compilation
     cam = scene.cameras[camera]
     image = _terms_flat(scene, cam, tile_size, progress, mesh, split=False)["image"]
     return image.reshape(cam.height, cam.width, -1)
@@ -132,7 +133,7 @@ def render(
     if mesh is not None:
         progress = None
     return _render(scene, scene.camera_index(camera), int(tile_size), progress, mesh,
-                   stored.is_forward_only())
+                   fusion_barrier.is_forward_mode_only())
 
 
 def render_terms(

@@ -1,4 +1,4 @@
-"""The renderer's internal layout: ``Vec3`` arithmetic, ``computed_once`` (exact in
+"""The renderer's internal layout: ``Vec3`` arithmetic, ``fusion_barrier`` (exact in
 value and in both derivative modes) and the depth-first schedule of the ray tree."""
 
 from __future__ import annotations
@@ -10,8 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from diffhall.fusion_barrier import fusion_barrier
+from diffhall.ray_tree import TERMS, tree_schedule
 from diffhall.safe import dot, safe_normalize
-from diffhall.trace import TERMS, _tree_schedule, computed_once
 from diffhall.vec import Vec3, cross, select
 
 RNG = np.random.default_rng(7)
@@ -42,19 +43,19 @@ def test_vec3_matches_array_arithmetic():
 
 
 def _f(x, y, tangents=True):
-    a, b = computed_once((jnp.sin(x) * y, jnp.where(x > 0, jnp.inf, x)), x, tangents)
+    a, b = fusion_barrier((jnp.sin(x) * y, jnp.where(x > 0, jnp.inf, x)), x, tangents)
     return a + jnp.where(jnp.isfinite(b), b, 0.0)
 
 
 @pytest.mark.parametrize("tangents", [True, False])
-def test_computed_once_is_exact_in_value_and_derivatives(tangents):
+def test_fusion_barrier_is_exact_in_value_and_derivatives(tangents):
     """Values stored with their tangents, or with tangents passed through."""
     f = functools.partial(_f, tangents=tangents)
     x = jnp.asarray(RNG.normal(size=8), jnp.float32)
     y = jnp.asarray(RNG.normal(size=8), jnp.float32)
     plain = jnp.sin(x) * y + jnp.where(x > 0, 0.0, x)
     np.testing.assert_array_equal(f(x, y), plain)
-    stored = computed_once({"v": x * y, "mask": x > 0}, y, tangents)
+    stored = fusion_barrier({"v": x * y, "mask": x > 0}, y, tangents)
     np.testing.assert_array_equal(stored["v"], x * y)
     np.testing.assert_array_equal(stored["mask"], x > 0)
 
@@ -64,7 +65,7 @@ def test_computed_once_is_exact_in_value_and_derivatives(tangents):
     reference = lambda x, y: jnp.sin(x) * y + jnp.where(x > 0, 0.0, x)  # noqa: E731
     for argnum in (0, 1):
         g = jax.grad(loss(f), argnum)(x, y)
-        assert np.all(np.isfinite(g))  # the inf inside computed_once gives no NaN
+        assert np.all(np.isfinite(g))  # the inf inside fusion_barrier gives no NaN
         np.testing.assert_allclose(g, jax.grad(loss(reference), argnum)(x, y), rtol=1e-6)
     # forward mode batched over several directions, as jacfwd does
     J = jax.jacfwd(f, argnums=(0, 1))(x, y)
@@ -74,7 +75,7 @@ def test_computed_once_is_exact_in_value_and_derivatives(tangents):
         np.testing.assert_allclose(a, b, rtol=1e-6)
     # a leaf without a derivative (a symbolic zero tangent) next to one with
     def partly(x):
-        a, b = computed_once((jax.lax.stop_gradient(x) * 2.0, x * 3.0), x, tangents)
+        a, b = fusion_barrier((jax.lax.stop_gradient(x) * 2.0, x * 3.0), x, tangents)
         return a + b
 
     np.testing.assert_allclose(jax.jacfwd(partly)(x), 3.0 * np.eye(8), rtol=1e-6)
@@ -86,18 +87,18 @@ def test_computed_once_is_exact_in_value_and_derivatives(tangents):
     np.testing.assert_allclose(hvp, hvp_ref, rtol=1e-5, atol=1e-6)
 
 
-def test_computed_once_forward_only_is_exact_in_forward_mode_and_refuses_reverse():
-    """Traced inside stored.forward_only(), tangents are stored by a division that is
+def test_fusion_barrier_forward_mode_only_is_exact_in_forward_mode_and_refuses_reverse():
+    """Traced inside fusion_barrier.forward_mode_only(), tangents are stored by a division that is
     not linear in them: jvp and jacfwd (also nested) are exact, and reverse mode fails
     to transpose rather than giving a wrong gradient."""
-    from diffhall.stored import forward_only, is_forward_only
+    from diffhall.fusion_barrier import forward_mode_only, is_forward_mode_only
 
     x = jnp.asarray(RNG.normal(size=8), jnp.float32)
     y = jnp.asarray(RNG.normal(size=8), jnp.float32)
     reference = lambda x, y: jnp.sin(x) * y + jnp.where(x > 0, 0.0, x)  # noqa: E731
-    assert not is_forward_only()
-    with forward_only():
-        assert is_forward_only()
+    assert not is_forward_mode_only()
+    with forward_mode_only():
+        assert is_forward_mode_only()
         np.testing.assert_array_equal(_f(x, y), reference(x, y))
         for a, b in zip(jax.jacfwd(_f, argnums=(0, 1))(x, y),
                         jax.jacfwd(reference, argnums=(0, 1))(x, y)):
@@ -108,7 +109,7 @@ def test_computed_once_forward_only_is_exact_in_forward_mode_and_refuses_reverse
         np.testing.assert_allclose(second, want, rtol=1e-5, atol=1e-6)
         with pytest.raises(Exception, match="transposed"):
             jax.grad(lambda x: jnp.sum(_f(x, y)))(x)
-    assert not is_forward_only()
+    assert not is_forward_mode_only()
     g = jax.grad(lambda x: jnp.sum(_f(x, y)))(x)  # outside, reverse mode works again
     np.testing.assert_allclose(g, jax.grad(lambda x: jnp.sum(reference(x, y)))(x), rtol=1e-6)
 
@@ -117,7 +118,7 @@ def test_computed_once_forward_only_is_exact_in_forward_mode_and_refuses_reverse
 def test_schedule_traces_every_node_once_from_its_parents_record(depth):
     """Play the schedule on a stack of labels: every node of the full tree is traced
     once, after its parent, reading the record its parent wrote, in pre-order."""
-    sched = _tree_schedule(depth)
+    sched = tree_schedule(depth)
     n_nodes = 2 ** (depth + 1) - 1
     assert len(sched["kind"]) == n_nodes
     stack = [None] * (depth + 2)
@@ -147,7 +148,7 @@ def test_schedule_traces_every_node_once_from_its_parents_record(depth):
     assert len(set(seen)) == n_nodes
     # pre-order: each node comes after its parent, the reflected subtree first
     assert seen == sorted(seen, key=lambda p: p.replace("r", "0").replace("t", "1"))
-    # the slots of trace_image_vjp, one per node: a node's children are the nodes its
+    # the slots of reverse_pass.trace_image_vjp, one per node: a node's children are the nodes its
     # reflected and transmitted rays are traced at, a leaf's the slot after the nodes
     children = sched["children"]
     assert children.shape == (n_nodes, 2)
@@ -192,10 +193,10 @@ def _plain_specular_factors(N, L, V, n, n_t, beta):
 
 
 def test_specular_factors_hand_written_jvp_equals_jax():
-    """trace.specular_factors' JVP is derived by hand: in float64 it equals JAX's own
+    """shading.specular_factors' JVP is derived by hand: in float64 it equals JAX's own
     derivative of the hall functions, in value, forward and reverse mode, at random
     and at degenerate points (every one finite)."""
-    from diffhall.trace import specular_factors
+    from diffhall.shading import specular_factors
 
     with jax.enable_x64(True), jax.debug_nans(True):
         N, L, V, n, n_t, beta = (jnp.asarray(c) for c in _specular_points())

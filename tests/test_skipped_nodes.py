@@ -1,8 +1,8 @@
 """Skipped nodes: where no ray of a batch exists at a node of the tree (every one is
 below a miss or a total internal reflection), the scans skip that node
-(``trace._any_exists``). That must change nothing: the colours, the terms, and the
+(``ray_tree.any_exists``). That must change nothing: the colours, the terms, and the
 derivatives in both modes (JAX's own and the hand-written reverse pass of
-``trace_image_vjp``) equal those of the same trace with no node skipped.
+``reverse_pass.trace_image_vjp``) equal those of the same trace with no node skipped.
 
 The batches: the top rows of conftest's scene (background only, so every node below
 the root is skipped), the bottom rows (the floor, whose transmitted rays leave the
@@ -10,15 +10,18 @@ scene: their children are skipped) and the whole image (nothing skipped)."""
 
 from __future__ import annotations
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import small_scene
 
-from diffhall import trace
+from diffhall import ray_tree
 from diffhall.camera import primary_directions
 from diffhall.render import _tile_points
+from diffhall.reverse_pass import trace_image_vjp
 from diffhall.vec import Vec3
 
 WIDTH, HEIGHT, ROWS = 16, 16, 4
@@ -47,12 +50,12 @@ def _existing_nodes(scene, o, d) -> list[bool]:
 
     def visit(record, level, kind):
         out.append(bool(jnp.any(record["exists"] > 0.5)))
-        _, (reflected, transmitted), _, _ = trace._node(scene, record, jnp.asarray(kind))
+        _, (reflected, transmitted), _, _ = ray_tree.trace_node(scene, record, jnp.asarray(kind))
         if level < scene.depth:
             visit(reflected, level + 1, 1)
             visit(transmitted, level + 1, 2)
 
-    visit(trace._root(o, d, scene.n_channels), 0, 0)
+    visit(ray_tree.root_record(o, d, scene.n_channels), 0, 0)
     return out
 
 
@@ -66,20 +69,30 @@ def test_the_batches_skip_nodes(scene):
 
 def test_rays_below_a_miss_or_tir_do_not_exist(scene):
     o, d = _rays(scene, 0, HEIGHT)
-    root = trace._root(o, d, scene.n_channels)
-    _, (reflected, transmitted), _, index = trace._node(scene, root, jnp.asarray(0))
+    root = ray_tree.root_record(o, d, scene.n_channels)
+    _, (reflected, transmitted), _, index = ray_tree.trace_node(scene, root, jnp.asarray(0))
     hit = np.asarray(index) >= 0
     assert hit.any() and not hit.all()
     np.testing.assert_array_equal(np.asarray(reflected["exists"]), hit.astype(float))
     # no ray is spawned below a ray that does not exist, even where it hits
     dead = {**root, "exists": jnp.zeros_like(root["exists"])}
-    _, children, _, _ = trace._node(scene, dead, jnp.asarray(0))
+    _, children, _, _ = ray_tree.trace_node(scene, dead, jnp.asarray(0))
     for child in children:
         assert not np.asarray(child["exists"]).any()
 
 
-def _never_skipped(monkeypatch):
-    monkeypatch.setattr(trace, "_any_exists", lambda r: jnp.asarray(True))
+def _never_skipped(monkeypatch) -> set[str]:
+    """Make every node traced; returns the set of modules that then call the
+    replacement (filled in as they are traced)."""
+    callers = set()
+
+    def any_exists(r):
+        callers.add(sys._getframe(1).f_globals["__name__"])
+        return jnp.asarray(True)
+
+    # where both scans (ray_tree's and reverse_pass's) look it up
+    monkeypatch.setattr(ray_tree, "any_exists", any_exists)
+    return callers
 
 
 def _all_ways(scene, o, d):
@@ -87,18 +100,17 @@ def _all_ways(scene, o, d):
     hand-written VJP, for one batch of rays."""
 
     def image(s, o, d):
-        return trace.trace_rays(s, o, d, split=False)["image"]
+        return ray_tree.trace_rays(s, o, d, split=False)["image"]
 
     weights = tuple(jnp.linspace(0.5, 1.5, o.x.shape[0]) * (c + 1) for c in range(3))
 
     def loss(s, o, d):
         return sum(jnp.sum(w * c) for w, c in zip(weights, image(s, o, d)))
 
-    value, vjp = trace.trace_image_vjp(lambda m: scene.replace(materials=m), scene.materials,
-                                       o, d)
+    value, vjp = trace_image_vjp(lambda m: scene.replace(materials=m), scene.materials, o, d)
     tangent = jax.tree.map(jnp.ones_like, scene)
     return dict(
-        terms=trace.trace_rays(scene, o, d),
+        terms=ray_tree.trace_rays(scene, o, d),
         image=image(scene, o, d),
         grad=jax.grad(loss, argnums=(0, 1, 2))(scene, o, d),
         jvp=jax.jvp(lambda s: image(s, o, d), (scene,), (tangent,))[1],
@@ -116,9 +128,12 @@ def test_skipping_changes_no_value_or_derivative(monkeypatch):
         batches = [_rays(scene, row, ROWS) for row in range(0, HEIGHT, ROWS)]
         skipping = jax.jit(lambda *args: _all_ways(*args))
         skipped = [skipping(scene, o, d) for o, d in batches]
-        _never_skipped(monkeypatch)
+        callers = _never_skipped(monkeypatch)
         tracing_all = jax.jit(lambda *args: _all_ways(*args))  # a new function: traced anew
         expected = [tracing_all(scene, o, d) for o, d in batches]
+    # the replacement took effect in the forward render's scan and in both of the
+    # hand-written reverse pass's
+    assert callers == {"diffhall.ray_tree", "diffhall.reverse_pass"}
     for result, reference in zip(skipped, expected):
         reference = dict(jax.tree_util.tree_leaves_with_path(reference))
         for path, value in jax.tree_util.tree_leaves_with_path(result):

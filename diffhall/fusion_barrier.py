@@ -1,4 +1,5 @@
-"""Values computed once and stored, for XLA on the CPU (see :func:`computed_once`)."""
+"""A fusion barrier for XLA on the CPU: values computed once and stored (see
+:func:`fusion_barrier`)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,9 @@ from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array
 
 
-def computed_once(tree, like: Array, tangents: bool = True):
-    """``tree``'s float arrays unchanged, but computed once and stored.
+def fusion_barrier(tree, like: Array, tangents: bool = True):
+    """``tree``'s float arrays unchanged, behind a fusion barrier: computed once and
+    stored, instead of recomputed inside every loop that reads them.
 
     XLA on the CPU fuses each output of a step into its own loop and copies every
     cheap operation it depends on into each of them: a ray's whole shading would be
@@ -23,12 +25,13 @@ def computed_once(tree, like: Array, tangents: bool = True):
 
     With ``tangents=False`` only the values are stored; tangents pass through as they
     are (for values whose tangents have one consumer each, where storing is a copy).
-    Traced inside :func:`forward_only`, tangents are stored in a way only forward mode
-    can use (see there).
+    Traced inside :func:`forward_mode_only`, tangents are stored in a way only forward
+    mode can use (see there).
     """
     leaves, treedef = jax.tree.flatten(tree)
     floats = [jnp.issubdtype(x.dtype, jnp.floating) for x in leaves]
-    store = (_stored_forward if _forward_only else _stored) if tangents else _stored_values
+    store = ((_barrier_forward if _forward_mode_only else _barrier) if tangents
+             else _barrier_values)
     stored = iter(store(tuple(x for x, f in zip(leaves, floats) if f),
                         jax.lax.stop_gradient(like)))
     return jax.tree.unflatten(treedef, [next(stored) if f else x
@@ -36,12 +39,12 @@ def computed_once(tree, like: Array, tangents: bool = True):
 
 
 @jax.custom_jvp
-def _stored(xs: tuple, like: Array) -> tuple:
+def _barrier(xs: tuple, like: Array) -> tuple:
     unit = 1.0 + 0.0 * like
     return tuple(x / unit for x in xs)
 
 
-def _stored_jvp(primals, tangents):
+def _barrier_jvp(primals, tangents):
     xs, like = primals
     dxs, _ = tangents
     # Tangents batched by jacfwd are (P, N) against a (N,) unit, and XLA turns a division
@@ -57,44 +60,43 @@ def _stored_jvp(primals, tangents):
     out = [jnp.zeros_like(x) for x in xs]
     for i, t in zip(live, stored):
         out[i] = t
-    return _stored(xs, like), tuple(out)
+    return _barrier(xs, like), tuple(out)
 
 
-_stored.defjvp(_stored_jvp, symbolic_zeros=True)
+_barrier.defjvp(_barrier_jvp, symbolic_zeros=True)
 
-_forward_only = False
+_forward_mode_only = False
 
 
 @contextlib.contextmanager
-def forward_only():
-    """Within this block, :func:`computed_once` stores tangents by dividing them by
+def forward_mode_only():
+    """Within this block, :func:`fusion_barrier` stores tangents by dividing them by
     1 + 0·tangent, each a stored array (one loop, no copy), instead of passing them
-    through the identity conditional of :func:`_stored_jvp` (a copy per tangent and
+    through the identity conditional of :func:`_barrier_jvp` (a copy per tangent and
     step). Exact, but not linear in the tangent: values traced here can be
     differentiated in forward mode only (``jax.jvp``, ``jax.jacfwd``); reverse mode
     through them fails to transpose, loudly. Used by :mod:`diffhall.derivatives`,
-    which traces the render for forward mode alone (the Jacobian 15 % faster on the
-    bench scene). Functions jitted inside must key their compilations on
-    :func:`is_forward_only` (see ``render._render``)."""
-    global _forward_only
-    before, _forward_only = _forward_only, True
+    which traces the render for forward mode alone. Functions jitted inside must key
+    their compilations on :func:`is_forward_mode_only` (see ``render._render``)."""
+    global _forward_mode_only
+    before, _forward_mode_only = _forward_mode_only, True
     try:
         yield
     finally:
-        _forward_only = before
+        _forward_mode_only = before
 
 
-def is_forward_only() -> bool:
-    """Whether :func:`forward_only` is active (a static property of a trace)."""
-    return _forward_only
+def is_forward_mode_only() -> bool:
+    """Whether :func:`forward_mode_only` is active (a static property of a trace)."""
+    return _forward_mode_only
 
 
 @jax.custom_jvp
-def _stored_forward(xs: tuple, like: Array) -> tuple:
-    return _stored(xs, like)
+def _barrier_forward(xs: tuple, like: Array) -> tuple:
+    return _barrier(xs, like)
 
 
-def _stored_forward_jvp(primals, tangents):
+def _barrier_forward_jvp(primals, tangents):
     xs, like = primals
     dxs, _ = tangents
     # a tangent batched by jacfwd (P, N) divided by a unit of its own shape: XLA keeps
@@ -102,17 +104,17 @@ def _stored_forward_jvp(primals, tangents):
     # copy that into every consumer)
     out = [jnp.zeros_like(x) if isinstance(t, SymbolicZero)
            else t / (1.0 + 0.0 * jax.lax.stop_gradient(t)) for x, t in zip(xs, dxs)]
-    return _stored_forward(xs, like), tuple(out)
+    return _barrier_forward(xs, like), tuple(out)
 
 
-_stored_forward.defjvp(_stored_forward_jvp, symbolic_zeros=True)
+_barrier_forward.defjvp(_barrier_forward_jvp, symbolic_zeros=True)
 
 
 @jax.custom_jvp
-def _stored_values(xs: tuple, like: Array) -> tuple:
-    return _stored(xs, like)
+def _barrier_values(xs: tuple, like: Array) -> tuple:
+    return _barrier(xs, like)
 
 
-@_stored_values.defjvp
-def _stored_values_jvp(primals, tangents):
-    return _stored(*primals), tangents[0]
+@_barrier_values.defjvp
+def _barrier_values_jvp(primals, tangents):
+    return _barrier(*primals), tangents[0]

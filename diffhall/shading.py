@@ -1,0 +1,340 @@
+"""Shading at a hit: what one node of the ray tree computes for each of its rays.
+
+For a batch of rays (``Vec3`` of shape (N,)): the nearest hit and the material
+there (:func:`surface_at`, a :class:`Surface`), the four local terms of
+docs/model.md summed over the lights, with each light's direction, shadow-ray
+crossings and shadow factor S (:func:`local_terms`), and the rays a hit spawns
+(:func:`spawn`). The ray tree (:mod:`diffhall.ray_tree`) calls these once per
+node.
+
+Layout: every per-ray value is an array of shape (N,) — vectors are ``Vec3``,
+colours tuples of C arrays — so XLA fuses a node's shading into a few loops over
+the rays (see :mod:`diffhall.vec` and :mod:`diffhall.fusion_barrier`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import hall
+from .fusion_barrier import fusion_barrier
+from .intersect import (
+    Primitive,
+    any_object,
+    by_object,
+    crossings,
+    nearest_hit,
+    offset_origin,
+)
+from .safe import dot, inverse_norm, pow_partials, reflect, refract, safe_norm, safe_normalize
+from .scene import Scene
+from .vec import Vec3, select
+
+# --------------------------------------------------------------------- colours
+
+# Colours are tuples of C arrays, one per channel, each of the rays' shape (N,): XLA
+# then fuses each node's shading into loops over the rays that compute every channel
+# at once. A (C, N) array would make it recompute all of a ray's shading per channel.
+
+
+def channels(f, *args):
+    """``f`` applied channel by channel: colour arguments (plain tuples) are indexed
+    per channel, the others (arrays, ``Vec3``) passed whole. Returns a colour."""
+    C = next(len(a) for a in args if type(a) is tuple)
+    return tuple(f(*(a[c] if type(a) is tuple else a for a in args)) for c in range(C))
+
+
+def colour_where(cond: Array, a: tuple, b) -> tuple:
+    """``jnp.where(cond, a, b)`` channel by channel; ``b`` a colour or one value."""
+    b = b if type(b) is tuple else (b,) * len(a)
+    return tuple(jnp.where(cond, x, y) for x, y in zip(a, b))
+
+
+def as_colour(x: Array) -> tuple:
+    """A (..., C) array of colours as a colour of C arrays."""
+    return tuple(x[..., c] for c in range(x.shape[-1]))
+
+
+# --------------------------------------------------------------------- material lookup
+
+
+@dataclasses.dataclass
+class ObjectMaterials:
+    """Each material field per object (spheres then planes): arrays (O,) or, for
+    colours, tuples of C arrays (O,); plus the static checker and Fresnel flags."""
+
+    k_dr: Array
+    k_sr: Array
+    k_st: Array
+    n: Array
+    n_t: Array
+    eta: Array
+    checker_size: Array
+    F_dr_a: tuple
+    F_dr_b: tuple
+    F_sr: tuple
+    F_st: tuple
+    T: tuple
+    checker: list[bool]
+    dielectric: list[bool]
+
+
+def object_materials(scene: Scene) -> ObjectMaterials:
+    m = scene.materials
+    which = list(scene.spheres.material + scene.planes.material)
+    # static indices: plain slices (a gather by an index array breaks inside shard_map)
+    per_object = lambda x: jnp.stack([x[i] for i in which])  # noqa: E731
+    return ObjectMaterials(
+        k_dr=per_object(m.k_dr), k_sr=per_object(m.k_sr), k_st=per_object(m.k_st),
+        n=per_object(m.n), n_t=per_object(m.n_t), eta=per_object(m.eta),
+        checker_size=per_object(m.checker_size),
+        F_dr_a=as_colour(per_object(m.F_dr[:, 0])), F_dr_b=as_colour(per_object(m.F_dr[:, 1])),
+        F_sr=as_colour(per_object(m.F_sr)), F_st=as_colour(per_object(m.F_st)),
+        T=as_colour(per_object(m.T)),
+        checker=[m.checker[i] for i in which], dielectric=[m.dielectric[i] for i in which],
+    )
+
+
+def checker_parity(P: Vec3, size: Array) -> Array:
+    """(floor(Px/size) + floor(Py/size) + floor(Pz/size)) mod 2 == 1, per ray."""
+    # piecewise constant in P and size: no gradient, and none of the division's NaNs
+    P = jax.lax.stop_gradient(P)
+    size = jax.lax.stop_gradient(jnp.where(size > 0, size, 1.0))
+    cells = jnp.floor(P.x / size) + jnp.floor(P.y / size) + jnp.floor(P.z / size)
+    return jnp.mod(cells, 2.0) == 1.0
+
+
+# --------------------------------------------------------------------------- one hit
+
+
+@dataclasses.dataclass
+class Surface:
+    """Everything the Hall terms need at the hits of one level (per ray).
+
+    Scalars are arrays (N,), colours tuples of C arrays (N,), vectors ``Vec3``.
+    """
+
+    hit: Array  # the ray hit a surface
+    index: Array  # which object was hit, as a float (-1 where the ray missed)
+    t: Array  # distance travelled to the hit
+    P: Vec3  # hit point
+    N: Vec3  # unit normal facing the ray (N·V >= 0)
+    V: Vec3  # unit vector to the eye / the previous hit
+    k_dr: Array
+    k_sr: Array
+    k_st: Array
+    n: Array
+    n_t: Array
+    F_dr: tuple  # the checker resolved
+    F_sr: tuple  # times R in the dielectric mode
+    F_st: tuple  # times 1 - R in the dielectric mode
+    eta_near: Array  # index on V's side
+    eta_far: Array  # index on the other side
+    T_near: tuple  # transmittance on V's side
+    T_far: tuple  # transmittance on the other side
+
+
+def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: Vec3, d: Vec3,
+               probes: dict | None = None) -> Surface:
+    """Trace rays (o, d) to their nearest hits and gather the material there.
+
+    ``probes`` (see :func:`diffhall.reverse_pass.material_probes`), if given, are added
+    to the values looked up: zeros whose cotangents are the per-ray cotangents of those
+    values."""
+    h = nearest_hit(prims, o, d)
+    h.index, h.t, h.P, h.N_out = fusion_barrier(
+        (h.index.astype(h.t.dtype), h.t, h.P, h.N_out), d.x)
+    h.hit = h.index >= 0  # from the stored index, not the intersection chain again
+
+    def at(values, field):
+        value = by_object(h.index, values)
+        return value if probes is None else value + probes[field]
+
+    def at_colour(values, field):
+        colour = tuple(by_object(h.index, v) for v in values)
+        return colour if probes is None else tuple(map(jnp.add, colour, probes[field]))
+
+    V = -d
+    inside = dot(h.N_out, d) > 0  # the outward normal points along d
+    N = select(inside, -h.N_out, h.N_out)
+    # misses read 0: keep their index positive so ratios stay finite
+    eta_mat = jnp.where(h.hit, at(mats.eta, "eta"), 1.0)
+    eta_med = scene.medium.eta
+    eta_near = jnp.where(inside, eta_mat, eta_med)
+    eta_far = jnp.where(inside, eta_med, eta_mat)
+    T_mat, T_med = at_colour(mats.T, "T"), as_colour(scene.medium.T)
+    T_near = colour_where(inside, T_mat, T_med)
+    T_far = colour_where(inside, T_med, T_mat)
+    F_dr = at_colour(mats.F_dr_a, "F_dr_a")
+    checker = any_object(h.index, mats.checker)
+    if checker is not None:
+        checker = checker & checker_parity(h.P, by_object(h.index, mats.checker_size))
+        F_dr = colour_where(checker, at_colour(mats.F_dr_b, "F_dr_b"), F_dr)
+    F_sr, F_st = at_colour(mats.F_sr, "F_sr"), at_colour(mats.F_st, "F_st")
+    dielectric = any_object(h.index, mats.dielectric)
+    if dielectric is not None:
+        R = hall.dielectric_reflectance(N, V, eta_near, eta_far)
+        F_sr = colour_where(dielectric, tuple(F * R for F in F_sr), F_sr)
+        F_st = colour_where(dielectric, tuple(F * (1.0 - R) for F in F_st), F_st)
+    fields = fusion_barrier(dict(
+        t=h.t, P=h.P, N=N, V=V, k_dr=at(mats.k_dr, "k_dr"), k_sr=at(mats.k_sr, "k_sr"),
+        k_st=at(mats.k_st, "k_st"), n=at(mats.n, "n"), n_t=at(mats.n_t, "n_t"), F_dr=F_dr,
+        F_sr=F_sr, F_st=F_st, eta_near=eta_near, eta_far=eta_far, T_near=T_near,
+        T_far=T_far,
+    ), d.x)
+    return Surface(hit=h.hit, index=h.index, **fields)
+
+
+PROBED = ("k_dr", "k_sr", "k_st", "n", "n_t", "eta", "F_dr_a", "F_dr_b", "F_sr", "F_st", "T")
+"""The material fields looked up per ray at the hits, which the reverse pass probes
+(:func:`diffhall.reverse_pass.material_probes`; ``checker_size`` only decides the
+checker's parity: it has no derivative)."""
+
+
+def material_table(mats: ObjectMaterials) -> dict:
+    """The per-object values a node reads from the materials: the ``PROBED`` fields
+    (arrays (O,), colours tuples of them) and ``k_st_F_st``, per object a colour of
+    scalars (the shadow factor's)."""
+    table = {f: getattr(mats, f) for f in PROBED}
+    table["k_st_F_st"] = tuple(tuple(mats.k_st[k] * F[k] for F in mats.F_st)
+                               for k in range(mats.k_st.shape[0]))
+    return table
+
+
+def light_direction(position: Float[Array, " 4"], P: Vec3) -> tuple[Vec3, Array]:
+    """L_j and the distance to light j from every hit (inf for a directional light)."""
+    w = jax.lax.stop_gradient(position[3])  # structure (0 or 1), not a parameter
+    to_light = Vec3(position[0], position[1], position[2]) - P * w
+    L = safe_normalize(to_light)
+    # only compared with crossing distances, never differentiated
+    dist = jax.lax.stop_gradient(jnp.where(w > 0.5, safe_norm(to_light), jnp.inf))
+    return L, dist
+
+
+def crossing_counts(prims: list[Primitive], P: Vec3, N: Vec3, L: Vec3, dist: Array
+                    ) -> tuple:
+    """Per object, how often (0, 1 or 2) the shadow ray from P towards the light crosses
+    its surface strictly before the light, as floats per ray (no derivative)."""
+    o = jax.lax.stop_gradient(offset_origin(P, N, L))
+    L = jax.lax.stop_gradient(L)
+    return tuple(sum(c.astype(dist.dtype) for c in crossings(prim, o, L, dist))
+                 for prim in prims)
+
+
+def shadow_factor(counts: tuple, k_st_F_st: list[tuple]) -> tuple:
+    """S_j: the product of k_st F_st over every crossing strictly between P and the
+    light, from :func:`crossing_counts`. ``k_st_F_st`` holds, per object, a colour of
+    per-ray arrays; returns a colour per ray."""
+    S = None
+    for n, kF in zip(counts, k_st_F_st):
+        factor = tuple(jnp.where(n > 1.5, x * x, jnp.where(n > 0.5, x, 1.0)) for x in kF)
+        S = factor if S is None else tuple(a * b for a, b in zip(S, factor))
+    return S
+
+
+@jax.custom_jvp
+def specular_factors(N: Vec3, L: Vec3, V: Vec3, n: Array, n_t: Array, beta: Array
+                     ) -> tuple[Array, Array]:
+    """The geometric factors of one light's two specular terms: ``hall``'s
+    specular_reflection and specular_transmission with unit k, I_l, F and S (the
+    terms are those colour factors times these), per ray; beta = eta_far / eta_near.
+
+    Their JVP is written out: each ray's partial derivatives are computed once and
+    stored, and tangents (or, in reverse mode, cotangents) are combined with them by
+    a few multiply-adds. Differentiated by JAX, the powers, the halfway vectors'
+    normalisations and the masks would be recomputed in every transpose, for every
+    channel and light.
+    """
+    return (hall.specular_reflection(1.0, 1.0, 1.0, 1.0, N, L, V, n),
+            hall.specular_transmission(1.0, 1.0, 1.0, 1.0, N, L, V, n_t, beta))
+
+
+def _lobe(lit: Array, N: Vec3, H: Vec3, inv_u: Array, n: Array):
+    """[lit] max(0, N·H)^n for H = ±u / |u| (``inv_u`` = 1 / |u|), and its partial
+    derivatives in n, in N and in u: d(N·H) = H·dN + (N - (N·H) H)·du / |u| for
+    H = u / |u| (dH = (du - H (H·du)) / |u|; the sign flips the last one)."""
+    x = dot(N, H)
+    p, dp_dx, dp_dn = pow_partials(x, n)
+    dp_dx = jnp.where(lit, dp_dx, 0.0)
+    return (jnp.where(lit, p, 0.0), jnp.where(lit, dp_dn, 0.0), H * dp_dx,
+            (N - H * x) * (dp_dx * inv_u))
+
+
+@specular_factors.defjvp
+def _specular_factors_jvp(primals, tangents):
+    N, L, V, n, n_t, beta = primals
+    dN, dL, dV, dn, dn_t, dbeta = tangents
+    # reflection: H = u / |u|, u = L + V (0 if u = 0), lit where N·L > 0
+    inv_u = inverse_norm(L + V)
+    g_r, a_n, a_N, a_u = _lobe(dot(N, L) > 0, N, (L + V) * inv_u, inv_u, n)
+    # transmission: H' = s w / |w|, s = sign(beta - 1), w = beta D - V = -beta L - V,
+    # so dw = -beta dL - dV - L dbeta (the sign and the masks have derivative 0)
+    D = -L
+    refractable = (dot(D, V) >= jnp.minimum(beta, 1.0 / beta)) & (beta != 1.0)
+    lit_t = (dot(N, L) < 0) & refractable
+    w = D * beta - V
+    inv_w = inverse_norm(w)
+    s = jnp.sign(beta - 1.0)
+    g_t, b_n, b_N, b_w = _lobe(lit_t, N, w * inv_w * s, inv_w, n_t)
+    b_w = b_w * s
+    b_beta = -dot(b_w, L)
+    # stored once per ray: the tangents' combinations below read them
+    g_r, g_t, a_n, a_N, a_u, b_n, b_N, b_w, b_beta = fusion_barrier(
+        (g_r, g_t, a_n, a_N, a_u, b_n, b_N, b_w, b_beta), n)
+    dg_r = dot(a_N, dN) + dot(a_u, dL + dV) + a_n * dn
+    dg_t = dot(b_N, dN) - dot(b_w, dL * beta + dV) + b_beta * dbeta + b_n * dn_t
+    return (g_r, g_t), (dg_r, dg_t)
+
+
+def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: Surface,
+                counts: list[tuple] | None = None, probes: dict | None = None
+                ) -> tuple[dict[str, tuple], list[tuple]]:
+    """The four local terms at each hit, summed over lights; 0 where the ray missed.
+
+    Also returns each light's :func:`crossing_counts`; given as ``counts`` (from an
+    earlier pass over the same rays) they are not computed again. ``probes``: as in
+    :func:`surface_at`, for the shadow factor's k_st F_st."""
+    # one broadcast per object and channel: reverse mode sums each over the rays once
+    k_st_F_st = [tuple(jnp.broadcast_to(kF, s.t.shape) for kF in per_object)
+                 for per_object in material_table(mats)["k_st_F_st"]]
+    if probes is not None:
+        k_st_F_st = jax.tree.map(jnp.add, k_st_F_st, list(probes["k_st_F_st"]))
+    beta = s.eta_far / s.eta_near
+    out = {"ambient": channels(hall.ambient, s.k_dr, as_colour(scene.ambient), s.F_dr)}
+    lit = {k: [] for k in ("diffuse", "specular_reflection", "specular_transmission")}
+    used = []
+    for j, (position, colour) in enumerate(zip(scene.lights.position, scene.lights.color)):
+        L, dist = fusion_barrier(light_direction(position, s.P), s.t)
+        if counts is None:
+            # stored: reverse mode then reads them instead of re-running every crossing
+            # test in each of the shadow product's transposes
+            crossed = fusion_barrier(crossing_counts(prims, s.P, s.N, L, dist), s.t)
+        else:
+            crossed = counts[j]
+        used.append(crossed)
+        S = fusion_barrier(shadow_factor(crossed, k_st_F_st), s.t)
+        I_l = as_colour(colour)
+        lit["diffuse"].append(channels(hall.diffuse, s.k_dr, I_l, s.F_dr, S, s.N, L))
+        g_r, g_t = specular_factors(s.N, L, s.V, s.n, s.n_t, beta)
+        lit["specular_reflection"].append(channels(
+            lambda k, I, F, S: k * I * F * S * g_r, s.k_sr, I_l, s.F_sr, S))
+        lit["specular_transmission"].append(channels(
+            lambda k, I, F, S: k * I * F * S * g_t, s.k_st, I_l, s.F_st, S))
+    zero = tuple(jnp.zeros_like(s.t) for _ in s.F_dr)
+    for k, per_light in lit.items():
+        out[k] = tuple(sum(c) for c in zip(*per_light)) if per_light else zero
+    return {k: colour_where(s.hit, v, 0.0) for k, v in out.items()}, used
+
+
+def spawn(s: Surface) -> tuple[Vec3, Vec3, Vec3, Vec3, Array]:
+    """Each ray's children: reflected origin and direction, transmitted origin and
+    direction, and whether the transmitted ray exists (False under TIR)."""
+    R = reflect(s.V, s.N)
+    eta_r = s.eta_near / s.eta_far
+    T_dir, exists = refract(s.V, s.N, eta_r)
+    return (offset_origin(s.P, s.N, s.N), R, offset_origin(s.P, s.N, -s.N), T_dir,
+            exists)
