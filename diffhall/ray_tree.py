@@ -6,8 +6,8 @@ shading of :mod:`diffhall.shading`), the rays still to trace kept on a small sta
 (see :func:`tree_schedule`). A ray that is not spawned (a miss above it, total
 internal reflection) is traced anyway and weighted 0, unless no ray of the batch at
 that node is: then the node is skipped (:func:`any_exists`). Colours are
-accumulated top-down, each ray carrying its weight in the pixel (see
-:func:`trace_rays`), so no level's hits need to be kept for a bottom-up pass.
+accumulated top-down, each ray carrying its weight in the pixel, its throughput
+(see :func:`trace_rays`), so no level's hits need to be kept for a bottom-up pass.
 
 Layout: every per-ray value is an array of shape (N,) — vectors are ``Vec3``,
 colours tuples of C arrays — so XLA fuses each step into a few loops over the rays
@@ -49,24 +49,26 @@ TERMS = (
 """The six terms of docs/model.md, in the lecture's order."""
 
 
-def _child_records(s: Surface, beta: tuple, exists: Array) -> tuple[dict, dict]:
+def _child_records(s: Surface, throughput: tuple, exists: Array) -> tuple[dict, dict]:
     """What a ray hands to its reflected and its transmitted child: the child's ray,
-    the parent's side of its "from surfaces" term, ``beta`` being the parent's weight
-    in the pixel (0 where the parent missed: it spawns nothing), and whether the child
-    exists (``exists``: whether the parent does; it must have hit a surface, and a
-    transmitted child needs refraction, not TIR)."""
+    the parent's side of its "from surfaces" term, ``throughput`` being the parent's
+    weight in the pixel (0 where the parent missed: it spawns nothing), and whether the
+    child exists (``exists``: whether the parent does; it must have hit a surface, and
+    a transmitted child needs refraction, not TIR)."""
     o_r, d_r, o_t, d_t, refracts = spawn(s)
-    beta = colour_where(s.hit, beta, 0.0)
+    throughput = colour_where(s.hit, throughput, 0.0)
     spawns = jnp.where(s.hit, exists, 0.0)
-    reflected = dict(o=o_r, d=d_r, beta=beta, k=s.k_sr, F=s.F_sr, T=s.T_near,
+    reflected = dict(o=o_r, d=d_r, throughput=throughput, k=s.k_sr, F=s.F_sr, T=s.T_near,
                      exists=spawns)
-    transmitted = dict(o=o_t, d=d_t, beta=beta, k=s.k_st, F=s.F_st, T=s.T_far,
+    transmitted = dict(o=o_t, d=d_t, throughput=throughput, k=s.k_st, F=s.F_st, T=s.T_far,
                        exists=jnp.where(refracts, spawns, 0.0))
     return reflected, transmitted
 
 
 OWN_TERMS = ("ambient", "diffuse", "specular_reflection", "specular_transmission",
-              "background")
+             "background")
+"""The colours a node adds itself: its local terms and, where its rays miss, the
+background, each times its throughput."""
 
 
 def tree_schedule(depth: int) -> dict[str, np.ndarray]:
@@ -128,8 +130,8 @@ def trace_node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = 
                probes: dict | None = None, reverse: bool = False
                ) -> tuple[list[tuple], tuple[dict, dict], list[tuple], Array]:
     """One node of the tree for every ray of record ``r``: its own colour terms
-    (``OWN_TERMS``, weighted by its beta), its children's records, its shadow rays'
-    crossing counts (``counts``, if given, are used instead of computed) and the
+    (``OWN_TERMS``, weighted by its throughput), its children's records, its shadow
+    rays' crossing counts (``counts``, if given, are used instead of computed) and the
     index of the object each ray hit. ``kind``: 0 root, 1 reflected, 2 transmitted (a
     traced scalar); ``probes``: see :func:`diffhall.reverse_pass.material_probes`.
     ``reverse``: the node is differentiated by the hand-written reverse pass
@@ -139,20 +141,21 @@ def trace_node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = 
     prims = primitives(scene)
     mats = object_materials(scene)
     s = surface_at(scene, prims, mats, r["o"], r["d"], probes)
-    # the weight in the pixel: the parent's "from surfaces" factor times its weight
+    # the throughput: the parent's "from surfaces" factor times the parent's throughput
     from_reflection = channels(hall.specular_reflection_from_surfaces,
-                               r["k"], r["F"], r["beta"], r["T"], s.t, s.hit)
+                               r["k"], r["F"], r["throughput"], r["T"], s.t, s.hit)
     from_transmission = channels(hall.specular_transmission_from_surfaces,
-                                 r["k"], r["F"], r["beta"], r["T"], s.t, s.hit,
+                                 r["k"], r["F"], r["throughput"], r["T"], s.t, s.hit,
                                  r["exists"] > 0.5)
-    beta = tuple(jnp.select([kind == 1, kind == 2], [a, b], root_beta)
-                 for a, b, root_beta in zip(from_reflection, from_transmission, r["beta"]))
-    beta = fusion_barrier(beta, s.t)
+    throughput = tuple(jnp.select([kind == 1, kind == 2], [a, b], at_root)
+                       for a, b, at_root in zip(from_reflection, from_transmission,
+                                                r["throughput"]))
+    throughput = fusion_barrier(throughput, s.t)
     own, counts = local_terms(scene, prims, mats, s, counts, probes)
     own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in scene.background)
-    own = [tuple(b * x for b, x in zip(beta, own[k])) for k in OWN_TERMS]
+    own = [tuple(b * x for b, x in zip(throughput, own[k])) for k in OWN_TERMS]
     own = fusion_barrier(own, s.t, tangents=reverse)
-    return own, _child_records(s, beta, r["exists"]), counts, s.index
+    return own, _child_records(s, throughput, r["exists"]), counts, s.index
 
 
 def any_exists(r: dict) -> Array:
@@ -184,10 +187,11 @@ def broadcast_rays(o: Vec3, d: Vec3) -> tuple[Vec3, Vec3]:
 
 
 def root_record(o: Vec3, d: Vec3, C: int) -> dict:
-    """The record of the tree's root: the rays (o, d), weight 1 in the pixel, unit
-    "from surfaces" factors, every ray existing (see :func:`_child_records`)."""
+    """The record of the tree's root: the rays (o, d), throughput 1, unit "from
+    surfaces" factors, every ray existing (see :func:`_child_records`)."""
     one = jnp.ones_like(o.x)
-    return dict(o=o, d=d, beta=(one,) * C, k=one, F=(one,) * C, T=(one,) * C, exists=one)
+    return dict(o=o, d=d, throughput=(one,) * C, k=one, F=(one,) * C, T=(one,) * C,
+                exists=one)
 
 
 def nothing_to_hit(scene: Scene) -> bool:
@@ -230,10 +234,11 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
 
     The model's recursion I = local + k_sr F_sr I_sr T_near^dist_r + k_st F_st I_st
     T_far^dist_t is linear in I_sr and I_st, so it is evaluated top-down: every ray of
-    the tree carries its weight beta in the pixel (the product of the "from surfaces"
-    factors above it) and adds beta (local + background) to the first-hit term of its
-    subtree. One ``lax.scan`` step traces one node of the tree for all N rays, so the
-    compiled program holds the tree's body once, whatever the depth.
+    the tree carries its weight in the pixel, its throughput (the product of the "from
+    surfaces" factors above it), and adds throughput × (local + background) to the
+    first-hit term of its subtree. One ``lax.scan`` step traces one node of the tree
+    for all N rays, so the compiled program holds the tree's body once, whatever the
+    depth.
     """
     o, d = broadcast_rays(o, d)
     shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
