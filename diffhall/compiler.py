@@ -2,18 +2,17 @@
 
 XLA on the CPU vectorises loops 256 bits wide by default, also on CPUs with AVX-512
 (a default chosen for older chips, which slow their clocks on 512-bit
-instructions). The tracer is arithmetic on arrays of rays, and on this project's
-AVX-512 machine 512-bit vectors make the gradient and the Jacobian faster and the
-forward render no slower (README, Performance).
+instructions). The tracer is arithmetic on arrays of rays: 512-bit vectors make its
+gradient and its Jacobian faster and its forward render no slower
+(docs/performance.md).
 
 XLA also copies a loop's carried buffers where its default analysis cannot prove
 that a value is dead before it is overwritten; the tracer's scans carry a stack of
 ray records (and, in reverse mode, of their cotangents) written in place every
-step. Copy insertion with region analysis proves more of those writes safe: the
-forward render, the gradient and the Jacobian ran 8-18 % faster on the bench scene,
-with bit-identical results (README, Performance). ``loss_and_grad``'s per-node slots
-(``trace.trace_image_vjp``) depend on it: without it they are copied every step, and
-its gradient takes twice as long.
+step. Copy insertion with region analysis proves more of those writes safe, so fewer
+buffers are copied, with bit-identical results (docs/performance.md).
+``loss_and_grad``'s per-node slots (``reverse_pass.trace_image_vjp``) depend on it:
+without it they are copied every step.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ light position ``(4,)``) gives either
   ``out[0]`` is what the red channel of F_sr does).
 
 The derivatives follow the renderer's conventions where the true derivative is
-undefined (README "Gradients", :mod:`diffhall.safe`): edges of objects, shadows and
+undefined (docs/model.md, :mod:`diffhall.safe`): edges of objects, shadows and
 checker cells do not move, and the w of a light's position has derivative 0.
 
 :func:`derivative_images` takes several paths at once: the images of all their
@@ -27,10 +27,8 @@ Only the arrays that hold the paths are differentiated, and in two nested
 ``jax.jvp``s: the outer one for the parameters that move rays (cameras, spheres,
 planes, indices of refraction), the inner one for those that only shade. A ray's
 origin and direction, its hit, normal and distance then carry tangents only for
-the first kind: ``jax.jacfwd`` of the render gives every tangent a place in them.
-On the bench scene at 256², the benchmark's 12 parameters (11 shading ones and the
-glass's eta) took 0.66 s this way against 0.91 s by ``jax.jacfwd`` (same process,
-interleaved medians).
+the first kind: ``jax.jacfwd`` of the render gives every tangent a place in them
+(docs/performance.md compares the two).
 """
 
 from __future__ import annotations

@@ -128,7 +128,7 @@ def loss_and_grad(
     ``jax.grad`` of the same loss would give it (equal to rounding). A part that only
     shades (no camera, sphere, plane or index of refraction in it: the rays do not
     depend on it) is differentiated without the reverse pass through the rays'
-    geometry, a quarter faster. ``pixel_loss`` and ``wrt`` are static: pass the same
+    geometry, which is faster. ``pixel_loss`` and ``wrt`` are static: pass the same
     function objects to reuse a compilation.
     Raises ``SceneError`` for a target of the wrong shape and ``ValueError`` for a
     ``pixel_loss`` that does not return one loss per pixel.

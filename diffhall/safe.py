@@ -35,7 +35,7 @@ Conventions where the true derivative is unbounded or undefined (docs/model.md):
   derivative is JAX's at a tie: the mean of the two one-sided ones.
 
 The renderer's other conventions (edges are not differentiated, a light's w and its
-distance carry no derivative) are listed in README.md, "Gradients".
+distance carry no derivative) are listed in docs/model.md.
 """
 
 from __future__ import annotations
