@@ -9,6 +9,11 @@ that node is: then the node is skipped (:func:`any_exists`). Colours are
 accumulated top-down, each ray carrying its weight in the pixel, its throughput
 (see :func:`trace_rays`), so no level's hits need to be kept for a bottom-up pass.
 
+A ray's record, what its parent hands it (:func:`_child_records`), is a dict: the ray
+(``o``, ``d``), its ``throughput`` (a colour), its parent's side of its "from
+surfaces" factor (``k``, ``F``, ``T``: k_sr, F_sr, T_near for a reflected ray, k_st,
+F_st, T_far for a transmitted one) and ``exists`` (1 where the ray is spawned at all).
+
 Layout: every per-ray value is an array of shape (N,) — vectors are ``Vec3``,
 colours tuples of C arrays — so XLA fuses each step into a few loops over the rays
 (see :mod:`diffhall.vec` and :mod:`diffhall.fusion_barrier`).
