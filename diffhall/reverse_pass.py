@@ -25,10 +25,6 @@ Why it is not a ``jax.custom_vjp`` of ``trace_rays``:
   runs after the whole forward pass: the residuals of every tile would have to be
   kept, or every tile traced again. Returning ``(image, vjp)`` as ``jax.vjp`` does
   lets the caller pull back at once.
-- Which part of the scene is differentiated (``build``, ``part``) and whether the
-  rays' geometry is (``geometry``) are the caller's: the reverse pass leaves out
-  whole groups of cotangents (the rays' origins and directions, the materials'
-  per-node sums) that a ``custom_vjp`` would have to return for every input.
 
 Writing the reverse pass instead of letting JAX transpose the forward scan keeps
 every buffer in place: JAX's transpose of a scan that reads a stack of records
