@@ -90,7 +90,7 @@ def map_tiles(one_tile: Callable[[jax.Array], Any], n_tiles: int, mesh: Mesh) ->
     tiles_spec = PartitionSpec(mesh.axis_names)
 
     # check_vma=False: the tracer's scan carries start from constants that the
-    # varying-axis checker would want cast by hand inside trace.py; every device
+    # varying-axis checker would want cast by hand inside ray_tree.py; every device
     # runs the same per-pixel code, and gradients of the replicated scene are
     # summed over devices by shard_map's transpose either way (tested against the
     # single-device gradient).
