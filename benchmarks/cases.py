@@ -13,6 +13,9 @@ compilation (``compile_cpu_s``: the CPU time it took, less sensitive to other lo
 on the machine; for the fit, the whole first fit). ``times_s`` are wall-clock
 times of the compiled function after one warm-up call; ``median_s`` is their median.
 
+``python -m benchmarks.cases process SIZE`` times whole ``diffhall`` processes
+instead (:mod:`benchmarks.process`).
+
 ``python -m benchmarks.cases interleaved SIZE`` instead times forward, gradient,
 gradient_shading and jacobian side by side in one process (:func:`run_interleaved`).
 """
@@ -52,7 +55,7 @@ FIT_START = {"materials.diffuse.k_dr": 0.6, "materials.plastic.k_sr": 0.2,
 """The 3-parameter Levenberg–Marquardt fit: true values (those of bench.toml) and start."""
 
 CASES = ("forward", "gradient", "gradient_shading", "gradient_jax", "jacobian", "jacobian_jax",
-         "fit")
+         "fit", "process")
 
 
 def _status_kb(field: str) -> int:
@@ -264,7 +267,11 @@ def main(argv: list[str] | None = None) -> None:
                    help="compile with xla_cpu_use_fusion_emitters=false (per compilation)")
     a = p.parse_args(argv)
     opts = {"xla_cpu_use_fusion_emitters": False} if a.legacy_emitters else None
-    if a.case == "interleaved":
+    if a.case == "process":
+        from .process import run_process
+
+        out = run_process(a.size, a.repeats, a.scene)
+    elif a.case == "interleaved":
         out = run_interleaved(a.size, a.repeats, a.scene)
     else:
         out = run_case(a.case, a.size, a.repeats, a.scene, opts)

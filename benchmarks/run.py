@@ -5,7 +5,9 @@ materials — by ``dh.loss_and_grad`` ("gradient") and by ``jax.grad`` of the lo
 ``dh.render`` ("gradient_jax"); by ``dh.loss_and_grad`` with respect to the material
 fields that only shade ("gradient_shading") — forward-mode Jacobian for 12 scalar
 parameters — by ``dh.derivative_images`` ("jacobian") and by ``jax.jacfwd`` of ``dh.render``
-("jacobian_jax") — a 3-parameter Levenberg–Marquardt fit) runs on
+("jacobian_jax") — a 3-parameter Levenberg–Marquardt fit; whole ``diffhall``
+processes with a cold and a warm compilation cache ("process",
+``benchmarks/process.py``)) runs on
 ``data/scenes/bench.toml`` in a fresh process (``benchmarks/cases.py``), so its peak
 memory is its own. Prints a table and writes everything to JSON (``--out``).
 
@@ -56,6 +58,11 @@ TARGETS = {  # issue 8, on the 2-core reference machine
     "compile_gradient_s": 10.0,
     "fit_128_s": 10.0,
     "gradient_peak_512_over_256": 2.0,
+    # issue 22: whole processes (the process case)
+    "process_fit_warm_s": 3.0,
+    "process_render_warm_s": 1.5,
+    "process_fit_cold_s": 10.0,
+    "process_help_s": 0.5,
 }
 
 
@@ -87,10 +94,11 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
         if partial is not None:
             partial.write_text(json.dumps({"results": results, "partial": True}, indent=1))
 
-    plan = [(c, s) for s in sizes for c in cases if c != "fit"]
-    if "fit" in cases:
-        # issue 8 asks for the fit at 128²; smaller only when every size is smaller
-        plan.append(("fit", 128 if max(sizes) >= 128 else max(sizes)))
+    plan = [(c, s) for s in sizes for c in cases if c not in ("fit", "process")]
+    for case in ("fit", "process"):
+        if case in cases:
+            # issue 8 asks for the fit at 128²; smaller only when every size is smaller
+            plan.append((case, 128 if max(sizes) >= 128 else max(sizes)))
     for case, size in plan:
         args = ["benchmarks.cases", case, str(size), "--repeats", str(repeats),
                 "--scene", str(scene)]
@@ -136,7 +144,7 @@ def summarise(report: dict) -> dict:
     ok = [r for r in report["results"] if "error" not in r]
     by = {(r["case"], r["size"], r["emitters"]): r for r in ok}
     for r in ok:
-        if r["case"] != "fit":
+        if r["case"] not in ("fit", "process"):
             r["ray_queries"] = ray_queries(r)
             fwd = by.get(("forward", r["size"], r["emitters"]))
             if fwd:
@@ -199,6 +207,15 @@ def summarise(report: dict) -> dict:
     fit = next((r for r in ok if r["case"] == "fit"), None)
     check(f"LM fit, 3 parameters ({fit['size'] if fit else 128}²) after compile [s]",
           fit and fit["median_s"], TARGETS["fit_128_s"])
+    proc = next((r for r in ok if r["case"] == "process"), None)
+    psize = proc["size"] if proc else 128
+    check(f"diffhall fit process, warm cache ({psize}²) [s]", proc and proc["fit_warm_s"],
+          TARGETS["process_fit_warm_s"])
+    check(f"diffhall render process, warm cache ({proc['render_size'] if proc else 256}²) [s]",
+          proc and proc["render_warm_s"], TARGETS["process_render_warm_s"])
+    check(f"diffhall fit process, cold cache ({psize}²) [s]", proc and proc["fit_cold_s"],
+          TARGETS["process_fit_cold_s"])
+    check("diffhall --help [s]", proc and proc["help_s"], TARGETS["process_help_s"])
     for case, name in (("gradient", "gradient"), ("gradient_jax", "gradient by jax.grad")):
         p512, p256 = get(case, 512, "peak_mb"), get(case, 256, "peak_mb")
         check(f"{name} peak memory 512² / 256²", p512 / p256 if p512 and p256 else None,
@@ -215,6 +232,8 @@ def print_table(report: dict, file=sys.stdout) -> None:
     rows = [("case", "size", "emitters", "compile s", "(cpu)", "median s", "× fwd", "ray queries",
              "Mrays/s", "peak MB", "temp MB")]
     for r in report["results"]:
+        if r["case"] == "process" and "error" not in r:
+            continue  # its own lines below
         if "error" in r:
             rows.append((r["case"], f"{r['size']}²", r.get("emitters", ""), "ERROR", "",
                          r["error"][:60], "", "", "", "", ""))
@@ -235,6 +254,16 @@ def print_table(report: dict, file=sys.stdout) -> None:
               f"compilation (first fit {fit['compile_s']:.2f} s), {fit['steps']} steps, "
               f"converged={fit['converged']}, max |fitted - true| = "
               f"{fit['max_abs_error']:.2e}", file=file)
+    proc = next((r for r in report["results"] if r["case"] == "process" and "error" not in r),
+                None)
+    if proc:
+        print(f"\nWhole processes (median of {proc['repeats']}, wall s; cpu s): --help "
+              f"{proc['help_s']:.2f}; render {proc['render_size']}² cold "
+              f"{proc['render_cold_s']:.2f}, warm {proc['render_warm_s']:.2f} "
+              f"({proc['render_warm_cpu_s']:.2f}); fit {proc['size']}² cold "
+              f"{proc['fit_cold_s']:.2f} ({proc['fit_cold_cpu_s']:.2f}), warm "
+              f"{proc['fit_warm_s']:.2f} ({proc['fit_warm_cpu_s']:.2f}); cache "
+              f"{proc['cache_entries']} entries, {proc['cache_mb']:.0f} MB", file=file)
     interleaved = report.get("interleaved") or []
     if interleaved:
         print("\nInterleaved in one process (median s; median of each round's ratio to its "

@@ -1,5 +1,12 @@
-"""The ``diffhall`` command line (docs/cli.md): ``render`` here; ``fit`` and ``demo``
-come from ``fitting.cli`` when it is installed.
+"""The ``diffhall`` command line (docs/cli.md): ``render`` here; other commands
+(``fit`` and ``demo``, from the ``fitting`` package) are found through the
+``diffhall.commands`` entry points of the installed packages, so that the core
+knows nothing of its users.
+
+An entry point is named by its command and names a function that adds the command
+to an argparse subparsers object (``fitting.cli:add_fit_command``). Only the
+command run is loaded (every one for ``diffhall --help``). Nothing here imports
+JAX until a command runs: ``diffhall --help`` stays quick.
 
 Exit status 0 on success, 2 for bad input (a one-line message on stderr, no
 traceback), 1 for anything else (also one line).
@@ -13,12 +20,16 @@ import importlib.metadata
 import math
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 
-from . import limits, sharding
+from .cli_args import add_cache_argument, add_distributed_arguments, add_force_argument
 
 PROG = "diffhall"
 _INT32_MAX = 2**31 - 1
+
+COMMANDS_GROUP = "diffhall.commands"
+"""The entry-point group other packages register their commands in."""
 
 _DESCRIPTION = """\
 A differentiable ray tracer of the Hall illumination model.
@@ -105,8 +116,8 @@ def _add_render(subparsers) -> None:
     p.add_argument("--depth", metavar="D", type=_at_least(0, "an integer >= 0"),
                    help="ray-tree depth; 0 renders the local terms only "
                         "(default: the file's [render] depth)")
-    limits.add_force_argument(p)
-    sharding.add_distributed_arguments(p)
+    add_force_argument(p)
+    add_distributed_arguments(p)
     p.set_defaults(func=render_command)
 
 
@@ -129,6 +140,7 @@ def _progress(width: int, height: int) -> Callable[[int, int], None]:
 
 def render_command(args: argparse.Namespace) -> int:
     """``diffhall render``: load, override, check the output path, render, save."""
+    from . import limits, sharding
     from .images import check_image_path, save_image
     from .render import render
     from .scene import InputError, SceneError
@@ -182,22 +194,36 @@ def _unavailable(name: str, reason: str) -> Callable[[argparse.Namespace], int]:
     return run
 
 
-def _add_fitting(subparsers) -> None:
-    """``fit`` and ``demo`` from ``fitting.cli``; placeholders that say why if it fails."""
-    try:
-        from fitting import cli as fitting_cli
+def _command_entry_points(only: str | None = None) -> list:
+    """The ``diffhall.commands`` entry points (only the one named ``only``, if given),
+    one per command name."""
+    found = importlib.metadata.entry_points(group=COMMANDS_GROUP)
+    seen, out = {"render"}, []
+    for ep in found:
+        if ep.name not in seen and (only is None or ep.name == only):
+            seen.add(ep.name)
+            out.append(ep)
+    return out
 
-        fitting_cli.add_commands(subparsers)
-    except (ImportError, AttributeError) as err:
-        reason = _one_line(err) or type(err).__name__
-        for name in ("fit", "demo"):
-            p = subparsers.add_parser(name, help=f"(not available: {reason})", add_help=False)
+
+def _add_registered(subparsers, only: str | None = None) -> None:
+    """The installed packages' commands (every one where none is named ``only``, so
+    that a mistyped command is told the choices); a placeholder that says why where
+    one fails to load."""
+    for ep in _command_entry_points(only) or _command_entry_points():
+        try:
+            ep.load()(subparsers)
+        except Exception as err:  # a broken plug-in must not take the others down
+            reason = _one_line(err) or type(err).__name__
+            p = subparsers.add_parser(ep.name, help=f"(not available: {reason})",
+                                      add_help=False)
             p.add_argument("rest", nargs=argparse.REMAINDER)
-            p.set_defaults(func=_unavailable(name, reason))
+            p.set_defaults(func=_unavailable(ep.name, reason))
 
 
-def build_parser(*, with_fitting: bool = True) -> argparse.ArgumentParser:
-    """The ``diffhall`` argument parser."""
+def build_parser(*, command: str | None = None) -> argparse.ArgumentParser:
+    """The ``diffhall`` argument parser: ``render`` and the registered commands (only
+    ``command``'s, when given: the one to run)."""
     try:
         version = importlib.metadata.version("diffhall")
     except importlib.metadata.PackageNotFoundError:  # run from a source tree
@@ -207,10 +233,14 @@ def build_parser(*, with_fitting: bool = True) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"{PROG} {version}")
+    add_cache_argument(parser)
     subparsers = parser.add_subparsers(title="commands", metavar="COMMAND")
     _add_render(subparsers)
-    if with_fitting:
-        _add_fitting(subparsers)
+    if command != "render":
+        _add_registered(subparsers, command)
+    for sub in subparsers.choices.values():
+        if not any("--no-cache" in a.option_strings for a in sub._actions):
+            add_cache_argument(sub, in_command=True)
     return parser
 
 
@@ -222,8 +252,9 @@ def _one_line(err: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    # `render` needs nothing from fitting: skip importing it (and optimistix)
-    parser = build_parser(with_fitting=not (argv and argv[0] == "render"))
+    # the command to run, where it is the first argument: only its parser is built
+    command = argv[0] if argv and not argv[0].startswith("-") else None
+    parser = build_parser(command=command)
     try:
         args = parser.parse_args(argv)
     except SystemExit as exit_:  # argparse has printed usage and the error (or --help)
@@ -233,6 +264,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
 
+    from . import cache
+
+    with warnings.catch_warnings():
+        # the cache's warning (a folder it cannot use) is one line, and the run goes on
+        shown = warnings.showwarning
+
+        def show(message, category, *rest, **kw):
+            if issubclass(category, cache.CacheWarning):
+                print(f"{PROG}: warning: {message}", file=sys.stderr)
+            else:
+                shown(message, category, *rest, **kw)
+
+        warnings.showwarning = show
+        if getattr(args, "no_cache", False):
+            cache.disable()
+        else:
+            cache.enable()
+        return _run(func, args)
+
+
+def _run(func: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
     from .scene import InputError
 
     try:

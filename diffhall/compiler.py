@@ -23,6 +23,11 @@ import os
 
 import jax
 
+from . import cache
+
+# on before diffhall compiles anything (docs/cache.md)
+cache.enable()
+
 
 def _cpu_has_avx512() -> bool:
     """Whether this machine's CPU reports AVX-512 (Linux; False where it cannot tell)."""
@@ -57,19 +62,51 @@ jitted function of yours that calls them compiles with its own, so pass these to
 (``jax.jit(f, compiler_options=diffhall.COMPILER_OPTIONS)``) for the same speed."""
 
 
+def _staging() -> bool:
+    """Whether this call is being staged into another program (a jit, or a
+    transformation inside one), where JAX refuses compiler options.
+
+    JAX says so only after tracing the function, so asking first saves tracing its
+    body twice. False where JAX's internals are not as expected: then the tuned jit
+    is tried and its refusal caught."""
+    try:
+        from jax._src import core
+        from jax._src.interpreters import partial_eval as pe
+
+        trace = core.trace_ctx.trace
+        while trace is not None:
+            if isinstance(trace, pe.DynamicJaxprTrace):
+                return True
+            trace = getattr(trace, "parent_trace", None)
+    except (ImportError, AttributeError):
+        pass
+    return False
+
+
 class _Jitted:
     """A function jitted twice: with :data:`COMPILER_OPTIONS` for calls at the top
     level, without them for calls inside another trace (a jit, scan or
-    linearisation), where JAX refuses compiler options."""
+    linearisation), where JAX refuses compiler options.
+
+    The tuned jit's body is a call of the plain one, so that the function itself is
+    traced once per signature, whichever way it is called first: JAX keeps the traced
+    program of a jit, and a nested call with the same signature reuses it (a render
+    traced for the target image is not traced again inside a fit's Jacobian). XLA
+    inlines the call: the compiled program is the one the function alone gives."""
 
     def __init__(self, fun, kwargs: dict):
         functools.update_wrapper(self, fun)
-        self._plain = jax.jit(fun, **kwargs)
-        self._tuned = jax.jit(fun, compiler_options=COMPILER_OPTIONS, **kwargs) \
+        self._plain = plain = jax.jit(fun, **kwargs)
+
+        @functools.wraps(fun)  # the signature, for static_argnames
+        def staged(*args, **kw):
+            return plain(*args, **kw)
+
+        self._tuned = jax.jit(staged, compiler_options=COMPILER_OPTIONS, **kwargs) \
             if COMPILER_OPTIONS else None
 
     def __call__(self, *args, **kwargs):
-        if self._tuned is not None:
+        if self._tuned is not None and not _staging():
             try:
                 return self._tuned(*args, **kwargs)
             except ValueError as e:

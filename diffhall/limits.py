@@ -27,6 +27,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from .cli_args import add_force_argument  # defined where the command line finds it
 from .scene import InputError, Scene
 
 INT32_MAX = 2**31 - 1
@@ -288,13 +289,6 @@ def int_argument(low: int, high: int = INT32_MAX, what: str = "an integer") -> C
         return value
 
     return parse
-
-
-def add_force_argument(parser: Any) -> None:
-    """``--force``: go ahead where the estimate says the run exceeds this machine."""
-    parser.add_argument("--force", action="store_true",
-                        help="run even where the estimated memory or time exceeds this "
-                             "machine's (see docs/robustness.md)")
 
 
 __all__ = ["Estimate", "INT32_MAX", "MAX_DEPTH", "TIME_LIMIT", "add_force_argument",

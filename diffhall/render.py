@@ -60,10 +60,11 @@ def _tile_points(camera: Camera, spp: int, tile: Array, tile_size: int) -> tuple
 
 def _terms_flat(
     scene: Scene, camera: Camera, tile_size: int, progress: Callable[[int, int], None] | None,
-    mesh: Mesh | None = None, split: bool = True,
+    mesh: Mesh | None = None, split: bool = True, tiles: Array | None = None,
 ) -> dict[str, Array]:
     """Per-pixel terms (H * W, C) for one camera, traced tile by tile (over ``mesh``);
-    with ``split=False`` only their sum, as ``{"image": ...}``."""
+    with ``split=False`` only their sum, as ``{"image": ...}``. With ``tiles`` (tile
+    indices) only those tiles' pixels, uncropped (len(tiles) * tile pixels, C)."""
     n_pixels = camera.width * camera.height
     tile_size = tile_pixels(n_pixels, tile_size)
     if mesh is not None:
@@ -84,6 +85,9 @@ def _terms_flat(
             jax.debug.callback(progress, tile + 1, n_tiles)
         return one_tile(tile)
 
+    if tiles is not None:
+        out = jax.lax.map(one_tile, tiles)
+        return {k: v.reshape(tiles.shape[0] * tile_size, -1) for k, v in out.items()}
     if mesh is not None:
         out = sharding.map_tiles(one_tile, n_tiles, mesh)
         return {k: v.reshape(-1, v.shape[-1])[:n_pixels] for k, v in out.items()}
@@ -103,6 +107,41 @@ def _render(scene: Scene, camera: int, tile_size: int, progress=None, mesh=None,
     cam = scene.cameras[camera]
     image = _terms_flat(scene, cam, tile_size, progress, mesh, split=False)["image"]
     return image.reshape(cam.height, cam.width, -1)
+
+
+@functools.partial(compiler.jit, static_argnames=("camera", "tile_size", "group",
+                                                  "forward_only"))
+def _render_group(scene: Scene, camera: int, tile_size: int, first: Array, group: int,
+                  forward_only: bool = False) -> Array:
+    # the pixels (flat) of tiles first .. first + group - 1 (past the last: wrapped)
+    cam = scene.cameras[camera]
+    return _terms_flat(scene, cam, tile_size, None, split=False,
+                       tiles=first + jnp.arange(group))["image"]
+
+
+PROGRESS_CALLS = 16
+"""At most this many ``progress`` calls per image."""
+
+
+def _render_reporting(scene: Scene, camera: int, tile_size: int,
+                      progress: Callable[[int, int], None]) -> Array:
+    """The image of :func:`_render`, in groups of tiles run one after another from
+    the host, with a ``progress`` call after each: a host callback inside the
+    compiled program would keep JAX from storing it in the compilation cache
+    (docs/cache.md). Every group is the same compiled program."""
+    cam = scene.cameras[camera]
+    n_pixels = cam.width * cam.height
+    n_tiles = -(-n_pixels // tile_pixels(n_pixels, tile_size))
+    group = -(-n_tiles // PROGRESS_CALLS)
+    forward_only = stored.is_forward_only()
+    parts = []
+    for first in range(0, n_tiles, group):
+        parts.append(_render_group(scene, camera, tile_size, jnp.asarray(first), group,
+                                   forward_only))
+        jax.block_until_ready(parts[-1])
+        progress(min(first + group, n_tiles), n_tiles)
+    image = parts[0] if len(parts) == 1 else jnp.concatenate(parts)
+    return image[:n_pixels].reshape(cam.height, cam.width, -1)
 
 
 @functools.partial(compiler.jit, static_argnames=("camera", "tile_size", "mesh"))
@@ -131,8 +170,11 @@ def render(
     """
     if mesh is not None:
         progress = None
-    return _render(scene, scene.camera_index(camera), int(tile_size), progress, mesh,
-                   stored.is_forward_only())
+    index = scene.camera_index(camera)
+    if progress is not None and not compiler._staging() and not any(
+            isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(scene)):
+        return _render_reporting(scene, index, int(tile_size), progress)
+    return _render(scene, index, int(tile_size), progress, mesh, stored.is_forward_only())
 
 
 def render_terms(

@@ -20,7 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import cache
 from .values import check_value
+
+cache.enable()  # before the first array of a scene is made (docs/cache.md)
 
 
 class InputError(ValueError):

@@ -23,18 +23,19 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+# the command-line options live where the command line finds them without JAX
+from .cli_args import (
+    COORDINATOR_ENV,
+    DEFAULT_TIMEOUT,
+    NUM_PROCESSES_ENV,
+    PROCESS_ID_ENV,
+    add_distributed_arguments,
+)
 from .scene import InputError
 
 PIXEL_AXIS = "pixels"
 """The name of the mesh axis that :func:`make_mesh` splits pixels over."""
 
-DEFAULT_TIMEOUT = 300
-"""Seconds a process waits for the coordinator and the others (the processes of a job
-may start minutes apart)."""
-
-COORDINATOR_ENV = "JAX_COORDINATOR_ADDRESS"
-NUM_PROCESSES_ENV = "JAX_NUM_PROCESSES"
-PROCESS_ID_ENV = "JAX_PROCESS_ID"
 
 
 def make_mesh(devices: Sequence[jax.Device] | int | None = None) -> Mesh:
@@ -252,34 +253,6 @@ def cluster_detected() -> bool:
     return all(v in os.environ for v in slurm) or "OMPI_MCA_orte_hnp_uri" in os.environ
 
 
-def add_distributed_arguments(parser: Any) -> None:
-    """``--distributed`` and the process options, for an argparse (sub)parser."""
-    group = parser.add_argument_group(
-        "scaling out",
-        "With --distributed the pixels of every image are split over all the devices "
-        "JAX sees. Several processes (one per host, or several on one machine) are "
-        "joined with jax.distributed when a coordinator or process count is given "
-        f"(options, or {COORDINATOR_ENV}, {NUM_PROCESSES_ENV}, {PROCESS_ID_ENV}) or "
-        "the run is a SLURM step or under mpirun; run the same command in every "
-        "process. Only process 0 writes output files.",
-    )
-    group.add_argument("--distributed", action="store_true",
-                       help="split the work over all devices (and processes)")
-    group.add_argument("--coordinator", metavar="HOST:PORT",
-                       help=f"process 0's address (default: ${COORDINATOR_ENV} or the "
-                            "cluster's)")
-    group.add_argument("--num-processes", metavar="N", type=int,
-                       help=f"how many processes take part (default: ${NUM_PROCESSES_ENV} "
-                            "or the cluster's)")
-    group.add_argument("--process-id", metavar="I", type=int,
-                       help=f"this process's id, 0 to N-1 (default: ${PROCESS_ID_ENV} or "
-                            "the cluster's)")
-    group.add_argument("--coordinator-timeout", metavar="SECONDS", type=_seconds,
-                       default=DEFAULT_TIMEOUT,
-                       help="how long to wait for the coordinator and the other processes "
-                            f"(default: {DEFAULT_TIMEOUT})")
-
-
 def mesh_from_arguments(args: Any) -> Mesh | None:
     """The mesh for a command run with :func:`add_distributed_arguments`' options:
     None without ``--distributed``; otherwise, after joining the other processes
@@ -296,18 +269,6 @@ def mesh_from_arguments(args: Any) -> Mesh | None:
         initialize_distributed(**settings, initialization_timeout=getattr(
             args, "coordinator_timeout", DEFAULT_TIMEOUT))
     return make_mesh()
-
-
-def _seconds(text: str) -> float:
-    import argparse
-
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not 0 < value <= 86400:
-        raise argparse.ArgumentTypeError(f"expected seconds from 0 to 86400, got {text}")
-    return value
 
 
 def is_writer() -> bool:

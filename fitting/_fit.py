@@ -2,12 +2,12 @@
 
 ``fn(y, args)`` takes ``y``, the unconstrained free parameters (a dict keyed by
 parameter name), and ``args = (scene, targets, theta0)``: the frozen scene, the
-target images and the start values. The solver runs in one compiled
-``lax.while_loop``, as optimistix's own ``least_squares`` does, with a host
-callback after each step for the progress bar and the loss history; everything
-static (which parameters, which cameras, the scene's structure) is part of the
-compiled program's key, every value is traced, so a second fit of a scene with the
-same structure and different values reuses the compiled solver.
+target images and the start values. The solver's loop runs on the host over two
+compiled programs, its start and one step (see ``_solve``), which report each step's
+loss to the progress bar; everything static (which parameters, which cameras, the
+scene's structure) is part of the compiled programs' keys, every value is traced,
+so a second fit of a scene with the same structure and different values reuses
+them, in this process and, through the persistent cache, in the next.
 """
 
 from __future__ import annotations
@@ -31,10 +31,8 @@ from diffhall.sharding import to_host
 from . import _camera, _loss, _params, _targets
 from ._progress import default_progress, progress_bar
 from ._result import FitResult
+from ._solvers import SOLVERS
 from ._uncertainty import Identifiability, identifiability, standard_errors
-
-SOLVERS = ("levenberg-marquardt", "gauss-newton", "dogleg", "bfgs")
-"""Solver names accepted by :func:`fit` (and ``diffhall fit --solver``)."""
 
 _LEAST_SQUARES_OPTIONS = {"jac": "fwd"}  # forward mode: p JVPs, p = a handful of parameters
 
@@ -103,24 +101,104 @@ def _loss_of_state(state: Any, m: int) -> Array:
     return 2.0 * f_info.f / m
 
 
-# The solve is compiled here rather than at the public entry point: ``fit`` itself
-# validates input and makes host-side decisions (which parameters the images
-# determine) between compiled pieces.
-_BARS: dict[int, Any] = {}
-"""Open progress bars by token. The step callback is this module's function, not a
-closure over the bar, so that it is the same static argument in every fit and showing
-a bar never recompiles a solve."""
-
-
-def _on_step(token, step, loss) -> None:
-    bar = _BARS.get(int(token))
-    if bar is not None:
-        bar.update(1)
-        bar.set_postfix(loss=f"{float(loss):.3e}", refresh=False)
-
 # diffhall's compiler options (512-bit vectors on CPUs with AVX-512) for the fit's own
 # compilations, which hold the renders (fits are not traced inside other jits)
 _jit = eqx.filter_jit(compiler_options=COMPILER_OPTIONS or None)
+
+# The solver loop: optimistix's own (``optimistix._iterate.iterative_solve``, which
+# ``optx.least_squares`` and ``optx.minimise`` run in a ``lax.while_loop``), here in
+# Python over two compiled programs, ``_start`` (``solver.init`` and
+# ``solver.terminate``) and ``_step`` (``solver.step`` and ``solver.terminate``).
+# Why not call ``optx.least_squares``: a loop on the host shows progress and records
+# each step's loss and y without a host callback inside a compiled program, and JAX's
+# persistent cache stores no program that holds a callback (docs/cache.md): with one,
+# the biggest program of a fit is compiled again in every process. Each step waits
+# for the last to decide whether to go on, which costs nothing next to a step (a
+# render and its Jacobian). What is copied: the init / step / terminate sequence,
+# and the result of a loop that ran out of steps (``nonlinear_max_steps_reached``).
+# What is added: a step into non-finite values ends the solve at the last finite
+# point. The state crosses between the programs as its array leaves; the rest of it
+# (static parts) is rebuilt inside ``_step`` from a traced ``solver.init``, so every
+# step calls the same compiled ``_step``. A fit sharded over a mesh keeps the loop in
+# one program (``_solve_sharded``): its state's structure differs between the two
+# programs (closure-converted functions in it capture different constants).
+
+_TAGS = frozenset()
+
+
+def _objective(solver, fn):
+    """(the function the solver sees, its options)."""
+    if isinstance(solver, optx.AbstractMinimiser):
+        return _HalfSumOfSquares(fn), {}
+    return fn, dict(_LEAST_SQUARES_OPTIONS)
+
+
+def _template(solver, objective, y, args, options):
+    """A solver state of the structure the loop carries. Traced inside ``_step`` for
+    its structure only: its arrays are unused, and compiled away. (An abstract
+    evaluation, ``eqx.filter_eval_shape``, gives a state of another structure where
+    the residuals are sharded over a mesh.)"""
+    f_struct, aux_struct = jax.eval_shape(objective, y, args)
+    return solver.init(objective, y, args, options, f_struct, aux_struct, _TAGS)
+
+
+def _state_leaves(state, where: tuple[bool, ...]) -> list:
+    """The state's array leaves: those ``where`` marks, in the order of its leaves."""
+    return [x for x, keep in zip(jax.tree_util.tree_leaves(state), where, strict=True)
+            if keep]
+
+
+def _state_of(template, leaves, where: tuple[bool, ...]):
+    """The state from its array leaves, the rest from ``template``."""
+    flat, treedef = jax.tree_util.tree_flatten(template)
+    arrays = iter(leaves)
+    flat = [next(arrays) if keep else x for x, keep in zip(flat, where, strict=True)]
+    return jax.tree_util.tree_unflatten(treedef, flat)
+
+
+@_jit
+def _start(solver, fn, y0, args):
+    """The solver state at ``y0`` (its array leaves, and which of its leaves they are)
+    and whether to stop there."""
+    objective, options = _objective(solver, fn)
+    f_struct, aux_struct = jax.eval_shape(objective, y0, args)
+    state = solver.init(objective, y0, args, options, f_struct, aux_struct, _TAGS)
+    terminate, result = solver.terminate(objective, y0, args, options, state, _TAGS)
+    # static (a tuple of bools): the state's own shapes and structures
+    # (ShapeDtypeStructs in it included) are told apart from its arrays
+    where = tuple(bool(eqx.is_array(x)) for x in jax.tree_util.tree_leaves(state))
+    return _state_leaves(state, where), where, terminate, result
+
+
+@_jit
+def _step(solver, fn, y, args, leaves, where, good_y):
+    """One solver step from ``y``: the new y, state leaves, whether to stop, the
+    result, the mean squared residual, and the last y with finite residuals."""
+    objective, options = _objective(solver, fn)
+    state = _state_of(_template(solver, objective, y, args, options), leaves, where)
+    m = jax.eval_shape(fn, y, args)[0].shape[0]
+    y, state, _ = solver.step(objective, y, args, options, state, _TAGS)
+    terminate, result = solver.terminate(objective, y, args, options, state, _TAGS)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v))
+                                for v in jax.tree_util.tree_leaves(y)]))
+    result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
+    loss = _loss_of_state(state, m)
+    # a step into non-finite residuals ends the solve; report the last finite point
+    good_y = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.isfinite(loss), a, b),
+                                    y, good_y)
+    return y, _state_leaves(state, where), terminate, result, loss, good_y
+
+
+_BARS: dict[int, Any] = {}
+"""``on_step`` of the sharded solves running, by token. The step callback is this
+module's function, not a closure, so that it is the same static argument in every fit
+and showing a bar never recompiles a solve."""
+
+
+def _on_step(token, step, loss) -> None:
+    report = _BARS.get(int(token))
+    if report is not None:
+        report(loss)
 
 
 def history_capacity(max_steps: int) -> int:
@@ -130,12 +208,13 @@ def history_capacity(max_steps: int) -> int:
 
 
 @_jit
-def _solve(solver, fn, y0, args, max_steps, capacity, token):
-    """Run ``solver`` from ``y0`` for at most ``max_steps`` steps (optimistix's loop)."""
-    is_minimiser = isinstance(solver, optx.AbstractMinimiser)
-    objective = _HalfSumOfSquares(fn) if is_minimiser else fn
-    options = {} if is_minimiser else dict(_LEAST_SQUARES_OPTIONS)
-    tags = frozenset()
+def _solve_sharded(solver, fn, y0, args, max_steps, capacity, token):
+    """``_solve`` for residuals sharded over a mesh: the loop in one compiled
+    ``lax.while_loop`` (optimistix's, with a host callback a step for the progress
+    bar), which JAX's cache does not store. The solver state of a sharded fit does
+    not keep its structure between two programs (``_start``, ``_step``)."""
+    objective, options = _objective(solver, fn)
+    tags = _TAGS
     f_struct, aux_struct = jax.eval_shape(objective, y0, args)
     m = jax.eval_shape(fn, y0, args)[0].shape[0]
     state = solver.init(objective, y0, args, options, f_struct, aux_struct, tags)
@@ -179,6 +258,45 @@ def _solve(solver, fn, y0, args, max_steps, capacity, token):
         result,
     )
     return y, steps, terminate, result, history, y_history
+
+
+def _solve(solver, fn, y0, args, max_steps, on_step=None):
+    """Run ``solver`` from ``y0`` for at most ``max_steps`` steps; ``on_step(loss)``
+    after each. Returns (y, steps, terminate, result, losses, ys): y the last point
+    with finite residuals, losses and ys one per step."""
+    if fn.mesh is not None:
+        return _solve_on_mesh(solver, fn, y0, args, max_steps, on_step)
+    leaves, where, terminate, result = _start(solver, fn, y0, args)
+    y = good_y = y0
+    losses, ys, steps = [], [], 0
+    while (steps < max_steps and not bool(terminate)
+           and bool(result == optx.RESULTS.successful)):
+        y, leaves, terminate, result, loss, good_y = _step(solver, fn, y, args, leaves,
+                                                            where, good_y)
+        steps += 1
+        losses.append(loss)
+        ys.append(y)
+        if on_step is not None:
+            on_step(loss)
+    if bool(result == optx.RESULTS.successful) and not bool(terminate):
+        result = optx.RESULTS.nonlinear_max_steps_reached
+    return good_y, steps, bool(terminate), result, losses, ys
+
+
+def _solve_on_mesh(solver, fn, y0, args, max_steps, on_step):
+    token = max(_BARS, default=0) + 1
+    if on_step is not None:
+        _BARS[token] = on_step
+    try:
+        y, steps, terminate, result, hist, y_history = _solve_sharded(
+            solver, fn, y0, args, jnp.asarray(max_steps), history_capacity(max_steps),
+            jnp.asarray(token))
+    finally:
+        _BARS.pop(token, None)
+    steps = int(steps)
+    losses = list(np.asarray(hist)[:steps])
+    ys = [jax.tree_util.tree_map(lambda h, k=k: h[k], y_history) for k in range(steps)]
+    return y, steps, bool(terminate), result, losses, ys
 
 
 @_jit
@@ -288,24 +406,25 @@ def fit(
     if y0:
         enabled = default_progress() if progress is None else bool(progress)
         bar = progress_bar(total=max_steps, desc=f"fit ({solver})", enabled=enabled)
-        token = max(_BARS, default=0) + 1
-        if enabled:
-            _BARS[token] = bar
+
+        def on_step(loss) -> None:
+            if enabled:
+                bar.update(1)
+                bar.set_postfix(loss=f"{float(loss):.3e}", refresh=False)
+
         try:
-            y, steps, terminate, result, hist, y_history = _solve(
-                make_solver(solver, rtol=rtol, atol=atol), fn, y0, args,
-                jnp.asarray(max_steps), history_capacity(max_steps), jnp.asarray(token),
-            )
-            steps = int(steps)
+            y, steps, terminate, result, losses, ys = _solve(
+                make_solver(solver, rtol=rtol, atol=atol), fn, y0, args, max_steps, on_step)
         finally:
-            _BARS.pop(token, None)
             bar.close()
         # a step that met non-finite residuals has no loss to record
         # the solver's mean runs over pixels not fitted too (their residuals are 0)
         scale = sum(int(t.values.size) for t in images) / prepared.n_residuals
-        history = [scale * float(v) for v in np.asarray(hist)[:steps] if np.isfinite(v)]
+        history = [scale * float(v) for v in losses if np.isfinite(float(v))]
+        if ys:
+            y_history = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ys)
         renders, jacobians = renders + steps, jacobians + steps
-        converged = bool(terminate) and result == optx.RESULTS.successful
+        converged = terminate and bool(result == optx.RESULTS.successful)
         message = optx.RESULTS[result] or "converged"
     else:
         y, steps, converged = y0, 0, True

@@ -1,4 +1,6 @@
-"""``diffhall fit`` and ``diffhall demo`` (docs/cli.md); ``diffhall.cli`` adds them.
+"""``diffhall fit`` and ``diffhall demo`` (docs/cli.md), registered as the
+``diffhall.commands`` entry points ``fit`` and ``demo`` (pyproject.toml), which
+``diffhall.cli`` finds.
 
 Bad input raises :class:`diffhall.InputError` (``diffhall.cli.main`` turns it into a
 one-line message and exit status 2). Outputs are checked before the fit starts and
@@ -63,6 +65,12 @@ def _positive_int(text: str) -> int:
 
 def add_commands(subparsers) -> None:
     """Add ``fit`` and ``demo`` to an argparse subparsers object."""
+    add_fit_command(subparsers)
+    add_demo_command(subparsers)
+
+
+def add_fit_command(subparsers) -> None:
+    """Add ``fit`` to an argparse subparsers object (entry point ``fit``)."""
     p = subparsers.add_parser(
         "fit", help="fit scene parameters to target images",
         description=_FIT_DESCRIPTION, epilog=_FIT_EPILOG,
@@ -87,6 +95,9 @@ def add_commands(subparsers) -> None:
     sharding.add_distributed_arguments(p)
     p.set_defaults(func=fit_command)
 
+
+def add_demo_command(subparsers) -> None:
+    """Add ``demo`` to an argparse subparsers object (entry point ``demo``)."""
     d = subparsers.add_parser(
         "demo", help="fit the bundled example scene back from its own renders",
         description=_DEMO_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter,

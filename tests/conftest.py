@@ -4,13 +4,27 @@ compare with finite differences switch to float64 with ``jax.enable_x64(True)``.
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 
 import pytest
 
-# Subprocesses (CLI tests) and this process share compiled programs on disk.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/diffhall-jax-cache")
+# The suite's compilation cache (docs/cache.md) is its own, never the user's: one
+# folder per run, made here by the controlling process before it starts the xdist
+# workers, which inherit it, as do the CLI tests' subprocesses; all of them share
+# what any of them compiled. DIFFHALL_TEST_CACHE_DIR names a folder to keep across
+# runs instead (CI can keep it between runs of the same checkout).
+if "PYTEST_XDIST_WORKER" not in os.environ:
+    _KEEP = os.environ.get("DIFFHALL_TEST_CACHE_DIR")
+    os.environ["DIFFHALL_CACHE_DIR"] = _KEEP or tempfile.mkdtemp(prefix="diffhall-test-cache-")
+    os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)  # JAX's own would take precedence
 
 import diffhall as dh  # noqa: E402
+
+
+def pytest_unconfigure(config):
+    if not hasattr(config, "workerinput") and not os.environ.get("DIFFHALL_TEST_CACHE_DIR"):
+        shutil.rmtree(os.environ["DIFFHALL_CACHE_DIR"], ignore_errors=True)
 
 
 def small_scene(width: int = 16, height: int = 16, depth: int = 2) -> dh.Scene:

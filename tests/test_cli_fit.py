@@ -110,8 +110,7 @@ def test_bad_input_exits_2_and_leaves_outputs_alone(files, capsys):
 
 
 def test_demo_runs_end_to_end(tmp_path):
-    env = dict(os.environ)
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/diffhall-jax-cache")
+    env = dict(os.environ)  # carries the suite's DIFFHALL_CACHE_DIR from conftest
     proc = subprocess.run([sys.executable, "-m", "diffhall", "demo"], cwd=tmp_path,
                           capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr

@@ -92,7 +92,7 @@ def _command() -> list[str]:
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ)  # carries JAX_COMPILATION_CACHE_DIR from conftest
+    env = dict(os.environ)  # carries the suite's DIFFHALL_CACHE_DIR from conftest
     return subprocess.run([*_command(), *args], capture_output=True, text=True, cwd=cwd,
                           env=env, timeout=300)
 

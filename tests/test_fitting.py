@@ -287,8 +287,8 @@ def test_dogleg_and_bfgs_fit_too(solver):
 
 def test_solver_messages_and_progress_bar(capsys):
     build, true, start, free, _ = PROBLEMS["a_plastic"]
-    # the same compiled solve as the recovery test: max_steps is a traced value, and
-    # the progress callback a module-level function
+    # the same compiled start and step as the recovery test: the loop over steps, and
+    # the progress bar, are on the host
     result = fitting.fit(build(**start), dh.render(build(**true)), free,
                          max_steps=2, progress=True)
     assert not result.converged and result.steps == 2
