@@ -277,6 +277,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 shown(message, category, *rest, **kw)
 
         warnings.showwarning = show
+        # shown although the command keeps other library warnings off stderr (process.py)
+        warnings.simplefilter("always", cache.CacheWarning)
         if getattr(args, "no_cache", False):
             cache.disable()
         else:
