@@ -11,6 +11,9 @@ COORDINATOR_ENV = "JAX_COORDINATOR_ADDRESS"
 NUM_PROCESSES_ENV = "JAX_NUM_PROCESSES"
 PROCESS_ID_ENV = "JAX_PROCESS_ID"
 
+INT32_MAX = 2**31 - 1
+"""The largest count the compiled programs hold (indices and step counters are 32-bit)."""
+
 DEFAULT_TIMEOUT = 300
 """Seconds a process waits for the coordinator and the others (the processes of a job
 may start minutes apart)."""

@@ -27,10 +27,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .cli_args import add_force_argument  # defined where the command line finds it
+from .cli_args import INT32_MAX, add_force_argument  # defined where the command line finds it
 from .scene import InputError, Scene
 
-INT32_MAX = 2**31 - 1
 TILE_SIZE = 4096  # diffhall.render.DEFAULT_TILE_SIZE, kept here so no JAX is imported
 LANES = 16  # diffhall.render.LANES
 MAX_DEPTH = 30  # 2^(d+1) - 1 nodes must be a 32-bit index

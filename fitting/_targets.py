@@ -151,21 +151,6 @@ def prepare(
 # ---------------------------------------------------------------------- command line
 
 
-def add_arguments(p) -> None:
-    """``diffhall fit``'s camera options (docs/photographs.md)."""
-    g = p.add_argument_group("camera images (docs/photographs.md)")
-    g.add_argument("--exposure", action="store_true", help="fit a gain per target view")
-    g.add_argument("--white-balance", action="store_true",
-                   help="fit a gain per view and channel (the middle channel's is 1)")
-    g.add_argument("--response", metavar="linear|srgb|gamma:G",
-                   help="the camera's curve, applied to the render before it is compared "
-                        "with the stored values (default: srgb for PNG, linear for EXR/NPY)")
-    g.add_argument("--mask", metavar="[CAMERA=]MASK.png", nargs="+", action="extend",
-                   default=[], help="fit only the mask's nonzero pixels")
-    g.add_argument("--loss", metavar="l2|huber:D|cauchy:D", default="l2",
-                   help="the loss on each residual (default: l2)")
-
-
 def _split(scene: dh.Scene, spec: str, flag: str) -> tuple[str, str]:
     """(camera name, file) from ``[CAMERA=]FILE``, as ``--target`` reads it."""
     names = [c.name for c in scene.cameras]

@@ -13,16 +13,24 @@ import argparse
 import sys
 from importlib import resources
 from pathlib import Path
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 import diffhall as dh
-from diffhall import limits, sharding
-from diffhall.outputs import check_output, check_outputs, together, write_text
+from diffhall.cli_args import INT32_MAX, add_distributed_arguments, add_force_argument
 
-from . import _targets as camera_images
-from ._fit import SOLVERS, fit
-from ._result import format_value
+from ._solvers import SOLVERS
+
+# Only what defines the options is imported here: `diffhall --help` loads this module to
+# list its commands, so numpy, JAX, optimistix and the fit come in the commands' bodies.
+if TYPE_CHECKING:
+    import numpy as np
+
+
+def fit(*args, **kwargs):
+    """:func:`fitting.fit`, imported when a fit runs."""
+    from ._fit import fit as fit_
+
+    return fit_(*args, **kwargs)
 
 _FIT_DESCRIPTION = """\
 Fit scene parameters to target images.
@@ -57,8 +65,8 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    if value > limits.INT32_MAX:  # the solver counts steps in 32 bits
-        raise argparse.ArgumentTypeError(f"expected an integer from 1 to {limits.INT32_MAX}, "
+    if value > INT32_MAX:  # the solver counts steps in 32 bits
+        raise argparse.ArgumentTypeError(f"expected an integer from 1 to {INT32_MAX}, "
                                          f"got {value}")
     return value
 
@@ -90,10 +98,25 @@ def add_fit_command(subparsers) -> None:
     p.add_argument("--save-scene", metavar="FITTED.toml", help="write the fitted scene file")
     p.add_argument("--plot", metavar="FIT.png",
                    help="write a figure: target, fit, |difference|, loss per step")
-    limits.add_force_argument(p)
-    camera_images.add_arguments(p)
-    sharding.add_distributed_arguments(p)
+    add_force_argument(p)
+    _add_camera_arguments(p)
+    add_distributed_arguments(p)
     p.set_defaults(func=fit_command)
+
+
+def _add_camera_arguments(p) -> None:
+    """``diffhall fit``'s camera options (docs/photographs.md)."""
+    g = p.add_argument_group("camera images (docs/photographs.md)")
+    g.add_argument("--exposure", action="store_true", help="fit a gain per target view")
+    g.add_argument("--white-balance", action="store_true",
+                   help="fit a gain per view and channel (the middle channel's is 1)")
+    g.add_argument("--response", metavar="linear|srgb|gamma:G",
+                   help="the camera's curve, applied to the render before it is compared "
+                        "with the stored values (default: srgb for PNG, linear for EXR/NPY)")
+    g.add_argument("--mask", metavar="[CAMERA=]MASK.png", nargs="+", action="extend",
+                   default=[], help="fit only the mask's nonzero pixels")
+    g.add_argument("--loss", metavar="l2|huber:D|cauchy:D", default="l2",
+                   help="the loss on each residual (default: l2)")
 
 
 def add_demo_command(subparsers) -> None:
@@ -109,6 +132,8 @@ def add_demo_command(subparsers) -> None:
 
 def _targets(scene: dh.Scene, specs: list[str]) -> dict[str, np.ndarray]:
     """Camera name -> loaded image, from ``[CAMERA=]IMAGE`` arguments."""
+    from diffhall import limits
+
     names = [c.name for c in scene.cameras]
     out: dict[str, np.ndarray] = {}
     unnamed = 0
@@ -156,6 +181,11 @@ def _print_result(result) -> None:
 
 def fit_command(args: argparse.Namespace) -> int:
     """``diffhall fit``: load, check every input and output, fit, write the outputs."""
+    from diffhall import limits, sharding
+    from diffhall.outputs import check_outputs, together, write_text
+
+    from . import _targets as camera_images
+
     # every output against every input and each other, before any work
     output, save_scene, plot = check_outputs(
         [("-o", args.output), ("--save-scene", args.save_scene), ("--plot", args.plot)],
@@ -211,6 +241,8 @@ def demo_scene() -> dh.Scene:
 
 
 def _perturbed(scene: dh.Scene) -> dh.Scene:
+    import numpy as np
+
     for path in DEMO_FREE:
         field = path.split(".")[-1]
         value = np.asarray(scene.get(path)) * np.asarray(_DEMO_FACTORS[field])
@@ -222,6 +254,12 @@ def _perturbed(scene: dh.Scene) -> dh.Scene:
 
 def demo_command(args: argparse.Namespace) -> int:
     """``diffhall demo``."""
+    import numpy as np
+
+    from diffhall.outputs import check_output, together, write_text
+
+    from ._result import format_value
+
     folder = Path(args.output_dir)
     if folder.exists() and not folder.is_dir():
         raise dh.InputError(f"--output-dir {folder}: exists and is not a folder")

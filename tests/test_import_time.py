@@ -45,7 +45,7 @@ assert "--no-cache" in out.getvalue() and "--force" in out.getvalue()
     assert _loaded(setup) == []
 
 
-def test_help_lists_the_registered_commands():
+def test_help_lists_the_registered_commands_and_loads_nothing_heavy():
     setup = """
 import diffhall.cli
 out = io.StringIO()
@@ -55,8 +55,7 @@ with redirect_stdout(out):
 text = out.getvalue()
 assert "fit scene parameters" in text and "--max-steps" in text and "--output-dir" in text
 """
-    # fitting.cli (the commands' module) imports JAX itself, through fitting._targets
-    assert "matplotlib" not in _loaded(setup)
+    assert _loaded(setup) == []
 
 
 def test_a_name_of_the_package_loads_what_it_needs():
