@@ -11,6 +11,7 @@ permissions need a process of their own (a child started by Python, or forked).
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import json
 import os
@@ -104,7 +105,7 @@ class FakeRender:
 
     def __init__(self, monkeypatch):
         self.calls = 0
-        monkeypatch.setattr(sys.modules["diffhall.render"], "render", self)
+        monkeypatch.setattr(importlib.import_module("diffhall.render"), "render", self)
 
     def __call__(self, scene, camera, **options):
         self.calls += 1
@@ -163,7 +164,7 @@ def _signal_child(code: str, work: Path, wait_for: str | None, delay: float,
                 time.sleep(0.005)
         elif wait_for is not None:
             line = proc.stdout.readline()
-            assert line.strip() == wait_for, (line, proc.stderr.read() if proc.poll() else "")
+            assert line.strip() == wait_for, (line, proc.communicate(timeout=60)[1])
         time.sleep(delay)
         assert proc.poll() is None, proc.communicate()
         sent = time.monotonic()
@@ -173,6 +174,7 @@ def _signal_child(code: str, work: Path, wait_for: str | None, delay: float,
     finally:
         if proc.poll() is None:
             proc.kill()
+        proc.communicate()  # reaped and its pipes closed, whatever happened above
 
 
 def test_1_sigint_while_importing_ends_130_output_intact(work):
@@ -189,7 +191,7 @@ def test_1_sigint_while_importing_ends_130_output_intact(work):
 # the render's compile, made to happen (no compilation cache) and announced
 _COMPILING = """
 import sys
-import diffhall.process, diffhall.cli as cli
+import diffhall.process, diffhall.cli as cli, diffhall.render
 diffhall.process.install()
 R = sys.modules["diffhall.render"]
 real = R.render
