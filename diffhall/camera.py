@@ -26,3 +26,10 @@ def primary_directions(camera: Camera, px: Float[Array, " N"], py: Float[Array, 
     sx = (2 * px / camera.width - 1) * t * aspect
     sy = (1 - 2 * py / camera.height) * t
     return safe_normalize(forward + right * sx + true_up * sy)
+
+
+def pixel_spread(camera: Camera, spp: int) -> Array:
+    """The spread angle of a camera ray's cone: the angle one of a pixel's spp samples
+    subtends at the image's centre, 2 tan(fov / 2) / (height sqrt(spp)) (docs/model.md)."""
+    t = jnp.tan(jnp.deg2rad(camera.fov) / 2)
+    return 2.0 * t / (camera.height * round(spp**0.5))

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from . import compiler
-from .camera import primary_directions
+from .camera import pixel_spread, primary_directions
 from .render import DEFAULT_TILE_SIZE, _tile_points, tile_pixels
 from .reverse_pass import trace_image_vjp
 from .scene import Scene, SceneError, leaf_indices, moves_rays
@@ -76,10 +76,11 @@ def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Calla
         def rays(p):
             c = build(p).cameras[camera]
             d = primary_directions(c, *_tile_points(c, spp, tile, tile_size))
-            return Vec3(*(jnp.broadcast_to(a, d.x.shape) for a in Vec3.of(c.eye))), d
+            o = Vec3(*(jnp.broadcast_to(a, d.x.shape) for a in Vec3.of(c.eye)))
+            return o, d, jnp.broadcast_to(pixel_spread(c, spp), d.x.shape)
 
-        (o, d), rays_pullback = jax.vjp(rays, part)
-        image, trace_pullback = trace_image_vjp(build, part, o, d, geometry)
+        (o, d, spread), rays_pullback = jax.vjp(rays, part)
+        image, trace_pullback = trace_image_vjp(build, part, o, d, geometry, spread)
         pixel = tile * tile_size + jnp.arange(tile_size)
         weight = jnp.where(pixel < n_pixels, 1.0 / n_pixels, 0.0).astype(target.dtype)
         tile_target = jax.lax.dynamic_slice_in_dim(flat_target, tile * tile_size, tile_size)
@@ -97,8 +98,8 @@ def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Calla
 
         value, loss_pullback = jax.vjp(tile_loss, image)
         (ct_image,) = loss_pullback(jnp.ones_like(value))
-        ct_part, ct_o, ct_d = trace_pullback(ct_image)
-        (ct_rays,) = (rays_pullback((ct_o, ct_d)) if geometry
+        ct_part, ct_o, ct_d, ct_spread = trace_pullback(ct_image)
+        (ct_rays,) = (rays_pullback((ct_o, ct_d, ct_spread)) if geometry
                       else (jax.tree.map(jnp.zeros_like, part),))
         grad = jax.tree.map(lambda a, b, c: a + b + c, grad, ct_part, ct_rays)
         return (loss + value, grad), None

@@ -12,7 +12,9 @@ accumulated top-down, each ray carrying its weight in the pixel, its throughput
 A ray's record, what its parent hands it (:func:`_child_records`), is a dict: the ray
 (``o``, ``d``), its ``throughput`` (a colour), its parent's side of its "from
 surfaces" factor (``k``, ``F``, ``T``: k_sr, F_sr, T_near for a reflected ray, k_st,
-F_st, T_far for a transmitted one) and ``exists`` (1 where the ray is spawned at all).
+F_st, T_far for a transmitted one), ``exists`` (1 where the ray is spawned at all) and
+its cone: ``w``, its width at the origin, and ``spread``, its angle (docs/model.md's
+footprints).
 
 Layout: every per-ray value is an array of shape (N,) — vectors are ``Vec3``,
 colours tuples of C arrays — so XLA fuses each step into a few loops over the rays
@@ -28,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import hall
+from . import hall, textures
 from .fusion_barrier import fusion_barrier
 from .intersect import primitives
 from .scene import Scene
@@ -54,19 +56,21 @@ TERMS = (
 """The six terms of docs/model.md, in the lecture's order."""
 
 
-def _child_records(s: Surface, throughput: tuple, exists: Array) -> tuple[dict, dict]:
-    """What a ray hands to its reflected and its transmitted child: the child's ray,
+def _child_records(s: Surface, throughput: tuple, exists: Array, spread: Array
+                   ) -> tuple[dict, dict]:
+    """What a ray hands to its reflected and its transmitted child: the child's ray
+    and its cone (``w``, ``spread``: see :func:`diffhall.shading.child_cones`),
     the parent's side of its "from surfaces" term, ``throughput`` being the parent's
     weight in the pixel (0 where the parent missed: it spawns nothing), and whether the
     child exists (``exists``: whether the parent does; it must have hit a surface, and
     a transmitted child needs refraction, not TIR)."""
-    o_r, d_r, o_t, d_t, refracts = spawn(s)
+    o_r, d_r, o_t, d_t, refracts, spread_r, spread_t = spawn(s, spread)
     throughput = colour_where(s.hit, throughput, 0.0)
     spawns = jnp.where(s.hit, exists, 0.0)
     reflected = dict(o=o_r, d=d_r, throughput=throughput, k=s.k_sr, F=s.F_sr, T=s.T_near,
-                     exists=spawns)
+                     exists=spawns, w=s.width, spread=spread_r)
     transmitted = dict(o=o_t, d=d_t, throughput=throughput, k=s.k_st, F=s.F_st, T=s.T_far,
-                       exists=jnp.where(refracts, spawns, 0.0))
+                       exists=jnp.where(refracts, spawns, 0.0), w=s.width, spread=spread_t)
     return reflected, transmitted
 
 
@@ -145,7 +149,7 @@ def trace_node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = 
     without."""
     prims = primitives(scene)
     mats = object_materials(scene)
-    s = surface_at(scene, prims, mats, r["o"], r["d"], probes)
+    s = surface_at(scene, prims, mats, r["o"], r["d"], (r["w"], r["spread"]), probes)
     # the throughput: the parent's "from surfaces" factor times the parent's throughput
     from_reflection = channels(hall.specular_reflection_from_surfaces,
                                r["k"], r["F"], r["throughput"], r["T"], s.t, s.hit)
@@ -157,10 +161,22 @@ def trace_node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = 
                                                 r["throughput"]))
     throughput = fusion_barrier(throughput, s.t)
     own, counts = local_terms(scene, prims, mats, s, counts, probes)
-    own["background"] = tuple(jnp.where(s.hit, 0.0, b) for b in scene.background)
+    own["background"] = tuple(jnp.where(s.hit, 0.0, b)
+                              for b in background(scene, r["d"], r["spread"]))
     own = [tuple(b * x for b, x in zip(throughput, own[k])) for k in OWN_TERMS]
     own = fusion_barrier(own, s.t, tangents=reverse)
-    return own, _child_records(s, throughput, r["exists"]), counts, s.index
+    return own, _child_records(s, throughput, r["exists"], r["spread"]), counts, s.index
+
+
+def background(scene: Scene, d: Vec3, spread: Array) -> tuple:
+    """What a ray along d that hits nothing sees: the environment map, filtered over
+    the ray's angular footprint, or the background colour."""
+    env = scene.environment
+    if env is None:
+        return tuple(scene.background)
+    levels = textures.mip_levels(env.texels)
+    return textures.environment_lookup(levels, d, env.rotate, jnp.where(spread >= 0, spread,
+                                                                         -spread))
 
 
 def any_exists(r: dict) -> Array:
@@ -191,12 +207,14 @@ def broadcast_rays(o: Vec3, d: Vec3) -> tuple[Vec3, Vec3]:
     return tuple(Vec3(*(jnp.broadcast_to(a, shape) for a in v)) for v in (o, d))
 
 
-def root_record(o: Vec3, d: Vec3, C: int) -> dict:
+def root_record(o: Vec3, d: Vec3, C: int, spread: Array | None = None) -> dict:
     """The record of the tree's root: the rays (o, d), throughput 1, unit "from
-    surfaces" factors, every ray existing (see :func:`_child_records`)."""
+    surfaces" factors, every ray existing (see :func:`_child_records`), and cones of
+    width 0 at the eye opening by ``spread`` (0: a point sample, no footprint)."""
     one = jnp.ones_like(o.x)
+    spread = jnp.zeros_like(one) if spread is None else jnp.broadcast_to(spread, one.shape)
     return dict(o=o, d=d, throughput=(one,) * C, k=one, F=(one,) * C, T=(one,) * C,
-                exists=one)
+                exists=one, w=jnp.zeros_like(one), spread=spread.astype(one.dtype))
 
 
 def nothing_to_hit(scene: Scene) -> bool:
@@ -232,10 +250,13 @@ class _Scan(NamedTuple):
     terms: tuple  # the colours accumulated so far: TERMS and "background", or the image
 
 
-def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, tuple]:
+def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True,
+               spread: Array | None = None) -> dict[str, tuple]:
     """:func:`trace` on rays given as ``Vec3`` of shape (N,); each term is a colour,
     a tuple of C arrays (N,). With ``split=False`` only their sum, ``{"image": I}``
-    (cheaper: one accumulator per channel instead of seven).
+    (cheaper: one accumulator per channel instead of seven). ``spread``: each ray's
+    cone angle (:func:`diffhall.camera.pixel_spread` for camera rays), which sets the
+    footprints that filter textures; None, a point sample.
 
     The model's recursion I = local + k_sr F_sr I_sr T_near^dist_r + k_st F_st I_st
     T_far^dist_t is linear in I_sr and I_st, so it is evaluated top-down: every ray of
@@ -248,13 +269,14 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True) -> dict[str, 
     o, d = broadcast_rays(o, d)
     shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
     zero = jnp.zeros(shape, dtype)
+    root = root_record(o, d, C, spread)
     if nothing_to_hit(scene):
         # nothing to hit: every ray sees the background
-        background = tuple(jnp.broadcast_to(b, shape).astype(dtype) for b in scene.background)
-        return ({**{k: (zero,) * C for k in TERMS}, "background": background} if split
-                else {"image": background})
+        seen = tuple(jnp.broadcast_to(b, shape).astype(dtype)
+                     for b in background(scene, d, root["spread"]))
+        return ({**{k: (zero,) * C for k in TERMS}, "background": seen} if split
+                else {"image": seen})
     schedule = tree_schedule(scene.depth)
-    root = root_record(o, d, C)
     # the stack of records of rays still to trace
     records = zeroed_slots(root, scene.depth + 2)
 

@@ -18,7 +18,7 @@ from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
 from . import compiler, fusion_barrier, sharding
-from .camera import primary_directions
+from .camera import pixel_spread, primary_directions
 from .ray_tree import TERMS, trace_rays
 from .scene import Camera, Scene
 from .vec import Vec3
@@ -75,7 +75,8 @@ def _terms_flat(
     @jax.checkpoint
     def one_tile(tile):
         d = primary_directions(camera, *_tile_points(camera, spp, tile, tile_size))
-        terms = trace_rays(scene, Vec3.of(camera.eye), d, split=split)
+        terms = trace_rays(scene, Vec3.of(camera.eye), d, split=split,
+                           spread=pixel_spread(camera, spp))
         # each channel (spp * tile,) -> (tile,): the samples' mean over a leading axis
         return {k: jnp.stack([c.reshape(spp, tile_size).mean(axis=0) for c in v], axis=-1)
                 for k, v in terms.items()}

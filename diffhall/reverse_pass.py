@@ -96,17 +96,19 @@ class _Reverse(NamedTuple):
     ct_part: Any  # the cotangent of ``part`` from the nodes visited so far
 
 
-def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
+def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True,
+                    spread: Array | None = None):
     """The image along rays (o, d) of the scene ``build(part)``, and its VJP, with
     the reverse pass over the tree written out by hand (see the module's docstring).
 
     Returns ``(image, vjp)``: ``image`` a colour (C arrays (N,)), as
-    ``trace_rays(build(part), o, d, split=False)["image"]``; ``vjp(ct)`` maps a
-    cotangent colour of the image to ``(ct_part, ct_o, ct_d)``.
+    ``trace_rays(build(part), o, d, split=False, spread=spread)["image"]``; ``vjp(ct)``
+    maps a cotangent colour of the image to ``(ct_part, ct_o, ct_d, ct_spread)``.
 
     ``geometry=False`` says that no leaf of ``part`` moves a ray (``moves_rays``) and
-    that (o, d) do not depend on it: the rays down the tree are then constants, and
-    the reverse pass leaves out their cotangents; ``ct_o`` and ``ct_d`` are 0.
+    that (o, d) and the cones' ``spread`` do not depend on it: the rays down the tree
+    are then constants, and the reverse pass leaves out their cotangents; ``ct_o``,
+    ``ct_d`` and ``ct_spread`` are 0.
 
     The forward scan writes each node's children's records (17 values per ray in
     RGB) and its shadow rays' crossing counts in slots of their own, one per node
@@ -122,13 +124,15 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
     scene = build(part)
     o, d = broadcast_rays(o, d)
     shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
+    root = root_record(o, d, C, spread)
     if nothing_to_hit(scene):
         image, pullback = jax.vjp(
-            lambda p, o, d: trace_rays(build(p), o, d, split=False)["image"], part, o, d)
+            lambda p, o, d, spread: trace_rays(build(p), o, d, split=False,
+                                               spread=spread)["image"],
+            part, o, d, root["spread"])
         return image, pullback
     schedule = tree_schedule(scene.depth)
     n_nodes = len(schedule["kind"])
-    root = root_record(o, d, C)
     put = jax.lax.dynamic_update_index_in_dim
     # one slot per node and one, never written, for the leaves' children
     records = jax.tree.map(lambda buf, x: put(buf, x, 0, 0), zeroed_slots(root, n_nodes + 1),
@@ -172,9 +176,9 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
         scene = build(p)
         return scene.replace(materials=jax.lax.stop_gradient(scene.materials))
 
-    # the records' fields the reverse pass differentiates (without the rays' origins and
-    # directions where those are constants)
-    fields = [k for k in root if geometry or k not in ("o", "d")]
+    # the records' fields the reverse pass differentiates (without the rays' origins,
+    # directions and cones where those are constants)
+    fields = [k for k in root if geometry or k not in ("o", "d", "w", "spread")]
 
     def differentiated(record: dict) -> dict:
         return {k: record[k] for k in fields}
@@ -224,8 +228,9 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True):
                                                     len(table["k_dr"])))
         ct_part = jax.tree.map(jnp.add, reverse.ct_part, ct_materials)
         if not geometry:
-            return ct_part, jax.tree.map(jnp.zeros_like, o), jax.tree.map(jnp.zeros_like, d)
+            return (ct_part, jax.tree.map(jnp.zeros_like, o), jax.tree.map(jnp.zeros_like, d),
+                    jnp.zeros_like(root["spread"]))
         ct_root = read_slot(reverse.ct_records, jnp.asarray(0))
-        return ct_part, ct_root["o"], ct_root["d"]
+        return ct_part, ct_root["o"], ct_root["d"], ct_root["spread"]
 
     return image, vjp

@@ -11,6 +11,7 @@ Colours have a trailing spectrum axis of length C (3 for RGB, but nothing assume
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -65,6 +66,22 @@ class Lights(eqx.Module):
     color: Float[Array, "L C"]  # I_l, the light's colour
 
 
+class Texture(eqx.Module):
+    """An image texture (docs/scene_file.md): linear texels repeating every ``size``."""
+
+    texels: Float[Array, "h w C"]  # linear colours, row 0 at the top of the image
+    size: Float[Array, " 2"]  # world units (su, sv) one repeat of the image covers
+    file: str = eqx.field(static=True, default="")  # the file it was read from, if any
+
+
+class Environment(eqx.Module):
+    """An equirectangular environment map seen by rays that hit nothing (+y up)."""
+
+    texels: Float[Array, "h w C"]  # linear colours, row 0 at the top (+y)
+    rotate: Float[Array, ""]  # degrees the map is turned about +y
+    file: str = eqx.field(static=True, default="")  # the file it was read from, if any
+
+
 class Materials(eqx.Module):
     """All materials, stacked per field (docs/scene_file.md); index m is ``names[m]``."""
 
@@ -82,6 +99,17 @@ class Materials(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)  # material names, in order
     checker: tuple[bool, ...] = eqx.field(static=True)  # F_dr is a checker
     dielectric: tuple[bool, ...] = eqx.field(static=True)  # fresnel = "dielectric"
+    # the checker is box-filtered over the ray's footprint (filter = "box")
+    checker_box: tuple[bool, ...] = eqx.field(static=True, default=())
+    # per material, the index in Scene.textures of its F_dr, F_sr and F_st image (-1: none)
+    F_dr_image: tuple[int, ...] = eqx.field(static=True, default=())
+    F_sr_image: tuple[int, ...] = eqx.field(static=True, default=())
+    F_st_image: tuple[int, ...] = eqx.field(static=True, default=())
+
+    def image(self, field: str, m: int) -> int:
+        """The index in ``Scene.textures`` of material m's image for ``field``, or -1."""
+        images = getattr(self, f"{field}_image", ())
+        return images[m] if m < len(images) else -1
 
     def index(self, name: str) -> int:
         try:
@@ -105,6 +133,8 @@ class Planes(eqx.Module):
     point: Float[Array, "P 3"]  # a point on each plane
     normal: Float[Array, "P 3"]  # outward normal (normalised where used)
     material: tuple[int, ...] = eqx.field(static=True)  # material index of each plane
+    # the direction of an image texture's u on each plane (its normal part is dropped)
+    u_axis: Float[Array, "P 3"] | None = None
 
 
 class Medium(eqx.Module):
@@ -117,6 +147,10 @@ class Medium(eqx.Module):
 MATERIAL_SCALARS = ("k_dr", "k_sr", "k_st", "n", "n_t", "eta")
 MATERIAL_COLOURS = ("F_dr", "F_sr", "F_st", "T")
 MATERIAL_FIELDS = MATERIAL_SCALARS + MATERIAL_COLOURS
+IMAGE_FIELDS = ("F_dr", "F_sr", "F_st")
+"""The material colours that may be image textures."""
+CHECKER_FILTERS = ("box", "none")
+"""A checker's ``filter``: box-filtered over the ray's footprint, or point-sampled."""
 MATERIAL_DEFAULTS: dict[str, Any] = dict(
     k_dr=0.0, k_sr=0.0, k_st=0.0, n=1.0, n_t=1.0, eta=1.0, F_dr=1.0, F_sr=1.0, F_st=1.0, T=1.0
 )
@@ -136,10 +170,12 @@ class Scene(eqx.Module):
     planes: Planes
     medium: Medium
     ambient: Float[Array, " C"]  # I_a, the ambient light
-    background: Float[Array, " C"]  # colour of rays that hit nothing
+    background: Float[Array, " C"]  # colour of rays that hit nothing (without an environment)
     depth: int = eqx.field(static=True, default=3)  # ray-tree depth; 0 = local terms only
     spp: int = eqx.field(static=True, default=1)  # samples per pixel, a perfect square
     objects: tuple[tuple[str, int], ...] = eqx.field(static=True, default=())
+    textures: tuple[Texture, ...] = ()  # the image textures materials refer to
+    environment: Environment | None = None  # seen by rays that hit nothing, if given
 
     @property
     def n_channels(self) -> int:
@@ -221,8 +257,7 @@ class Scene(eqx.Module):
             out += [f"lights.{i}.color", f"lights.{i}.position"]
         out += ["ambient.color", "medium.eta", "medium.T", "background"]
         for i, (kind, _) in enumerate(self.objects):
-            fields = ("center", "radius") if kind == "sphere" else ("point", "normal")
-            out += [f"objects.{i}.{f}" for f in fields]
+            out += [f"objects.{i}.{f}" for f in OBJECT_PATH_FIELDS[kind]]
         for cam in self.cameras:
             out += [f"cameras.{cam.name}.{f}" for f in ("eye", "look_at", "up", "fov")]
         return out
@@ -240,7 +275,9 @@ _STATIC_WHERE = {
     "sphere.radius": lambda s: s.spheres.radius,
     "plane.point": lambda s: s.planes.point,
     "plane.normal": lambda s: s.planes.normal,
+    "plane.u_axis": lambda s: s.planes.u_axis,
 }
+OBJECT_PATH_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal", "u_axis")}
 
 
 def leaf_indices(scene: Scene) -> Scene:
@@ -276,6 +313,9 @@ def _locate(scene: Scene, path: str):
             raise SceneError(f"{path}: unknown material field {field!r} "
                              f"(known: {', '.join(MATERIAL_FIELDS)})")
         m = scene.materials.index(name)
+        k = scene.materials.image(field, m)
+        if k >= 0:  # an image texture: the path frees all of its texels
+            return (lambda s, k=k: s.textures[k].texels), ()
         if field == "F_dr":
             return _MATERIAL_WHERE[field], ((m,) if scene.materials.checker[m] else (m, 0))
         return _MATERIAL_WHERE[field], (m,)
@@ -287,11 +327,13 @@ def _locate(scene: Scene, path: str):
     if path in ("medium.eta", "medium.T"):
         return _STATIC_WHERE[path], ()
     if path in ("background", "render.background"):
+        if scene.environment is not None:  # an environment map: all of its texels
+            return (lambda s: s.environment.texels), ()
         return _STATIC_WHERE["background"], ()
     if head == "objects" and len(parts) == 3:
         i = _parse_index(path, parts[1], len(scene.objects))
         kind, k = scene.objects[i]
-        fields = ("center", "radius") if kind == "sphere" else ("point", "normal")
+        fields = OBJECT_PATH_FIELDS[kind]
         if parts[2] not in fields:
             raise SceneError(f"{path}: a {kind} has fields {', '.join(fields)}")
         return _STATIC_WHERE[f"{kind}.{parts[2]}"], (k,)
@@ -321,6 +363,38 @@ def _colour(value: Any, C: int, what: str) -> np.ndarray:
     if arr.shape != (C,):
         raise SceneError(f"{what}: expected a colour of length {C}, got shape {arr.shape}")
     return arr
+
+
+def default_u_axis(normal: Sequence[float]) -> np.ndarray:
+    """A plane's u direction where none is given: the world x axis, or the world z axis
+    where the normal is (nearly) along x (docs/scene_file.md)."""
+    n = np.asarray(normal, dtype=float)
+    n = n / np.linalg.norm(n)
+    return np.array([0.0, 0.0, 1.0]) if abs(n[0]) > 1.0 - 1e-3 else np.array([1.0, 0.0, 0.0])
+
+
+def _texture(spec: dict[str, Any], C: int, what: str) -> Texture:
+    """A :class:`Texture` from ``{"image": path or texels (h, w[, K]), "size": (su, sv)}``:
+    a path is read by :func:`diffhall.textures.read_texture`."""
+    from .textures import read_texture  # reads images: loaded only for scenes with textures
+
+    image = spec["image"]
+    if isinstance(image, str | os.PathLike):
+        texels, file = read_texture(image, C, f"{what}.image"), os.fspath(image)
+    else:
+        texels, file = np.asarray(image, dtype=float), os.fspath(spec.get("file", ""))
+        if texels.ndim == 2:
+            texels = texels[..., None]
+        if texels.ndim != 3 or texels.shape[0] < 1 or texels.shape[1] < 1:
+            raise SceneError(f"{what}.image: expected texels of shape (h, w, C), got "
+                             f"{texels.shape}")
+        if texels.shape[-1] == 1:
+            texels = np.broadcast_to(texels, (*texels.shape[:2], C))
+        if texels.shape[-1] != C:
+            raise SceneError(f"{what}.image: has {texels.shape[-1]} channels, expected 1 "
+                             f"or {C}")
+    size = np.broadcast_to(np.asarray(spec.get("size", 1.0), dtype=float), (2,))
+    return Texture(texels=_array(np.array(texels)), size=_array(np.array(size)), file=file)
 
 
 def make_camera(
@@ -357,35 +431,61 @@ def make_scene(
     """Build a :class:`Scene` in Python, without a file.
 
     ``materials`` maps a name to docs/scene_file.md fields (every one optional; ``F_dr`` may be
-    ``{"checker": {"colors": [a, b], "size": s}}``; ``fresnel`` is ``"constant"`` or
-    ``"dielectric"``). ``objects`` are dicts with ``type`` ``"sphere"`` (``center``,
-    ``radius``) or ``"plane"`` (``point``, ``normal``) and ``material``. ``lights``
-    are dicts with ``position`` (x, y, z, w) and ``color``. Colours may be scalars,
-    broadcast to ``n_channels``.
+    ``{"checker": {"colors": [a, b], "size": s, "filter": "box" or "none"}}``; ``F_dr``,
+    ``F_sr`` and ``F_st`` may be ``{"image": PATH or texels (h, w, C), "size": (su, sv)}``;
+    ``fresnel`` is ``"constant"`` or ``"dielectric"``). ``objects`` are dicts with
+    ``type`` ``"sphere"`` (``center``, ``radius``) or ``"plane"`` (``point``, ``normal``,
+    optional ``u_axis``) and ``material``. ``lights`` are dicts with ``position``
+    (x, y, z, w) and ``color``. Colours may be scalars, broadcast to ``n_channels``;
+    ``background`` may be ``{"image": PATH or texels, "rotate": degrees}``, an
+    environment map.
     """
     C = int(n_channels)
     if isinstance(cameras, Camera):
         cameras = (cameras,)
     names = tuple(materials)
     cols: dict[str, list] = {f: [] for f in MATERIAL_FIELDS}
-    checker_size, checker, dielectric = [], [], []
+    checker_size, checker, checker_box, dielectric = [], [], [], []
+    textures: list[Texture] = []
+    images: dict[str, list[int]] = {f: [] for f in IMAGE_FIELDS}
+
+    def colour_or_image(value: Any, field: str, name: str) -> np.ndarray:
+        """The colour of a plain field, or an image texture's mean colour (what the
+        per-object tables hold; hits look the image up)."""
+        if isinstance(value, dict) and "image" in value:
+            texture = _texture(value, C, f"materials.{name}.{field}")
+            images[field].append(len(textures))
+            textures.append(texture)
+            return np.asarray(texture.texels, dtype=float).mean(axis=(0, 1))
+        if field in images:
+            images[field].append(-1)
+        return _colour(value, C, f"materials.{name}.{field}")
+
     for name in names:
         spec = {**MATERIAL_DEFAULTS, **materials[name]}
         for f in MATERIAL_SCALARS:
             cols[f].append(float(spec[f]))
         f_dr = spec["F_dr"]
-        if isinstance(f_dr, dict):
+        if isinstance(f_dr, dict) and "checker" in f_dr:
             colors = f_dr["checker"]["colors"]
             cols["F_dr"].append([_colour(c, C, f"materials.{name}.F_dr") for c in colors])
             checker_size.append(float(f_dr["checker"]["size"]))
             checker.append(True)
+            mode = f_dr["checker"].get("filter", "box")
+            if mode not in CHECKER_FILTERS:
+                raise SceneError(f"materials.{name}.F_dr.checker.filter: unknown filter "
+                                 f"{mode!r} (expected 'box' or 'none')")
+            checker_box.append(mode == "box")
+            images["F_dr"].append(-1)
         else:
-            c = _colour(f_dr, C, f"materials.{name}.F_dr")
+            c = colour_or_image(f_dr, "F_dr", name)
             cols["F_dr"].append([c, c])
             checker_size.append(1.0)
             checker.append(False)
-        for f in ("F_sr", "F_st", "T"):
-            cols[f].append(_colour(spec[f], C, f"materials.{name}.{f}"))
+            checker_box.append(False)
+        for f in ("F_sr", "F_st"):
+            cols[f].append(colour_or_image(spec[f], f, name))
+        cols["T"].append(_colour(spec["T"], C, f"materials.{name}.T"))
         mode = spec.get("fresnel", "constant")
         if mode not in ("constant", "dielectric"):
             raise SceneError(f"materials.{name}.fresnel: unknown mode {mode!r}")
@@ -399,7 +499,7 @@ def make_scene(
                 f"objects.{i}.material: unknown material {obj['material']!r}"
             ) from None
 
-    sph_c, sph_r, sph_m, pl_p, pl_n, pl_m, order = [], [], [], [], [], [], []
+    sph_c, sph_r, sph_m, pl_p, pl_n, pl_u, pl_m, order = [], [], [], [], [], [], [], []
     for i, obj in enumerate(objects):
         if obj["type"] == "sphere":
             order.append(("sphere", len(sph_r)))
@@ -410,10 +510,18 @@ def make_scene(
             order.append(("plane", len(pl_m)))
             pl_p.append(obj["point"])
             pl_n.append(obj["normal"])
+            pl_u.append(obj.get("u_axis") if obj.get("u_axis") is not None
+                        else default_u_axis(obj["normal"]))
             pl_m.append(mat_index(obj, i))
         else:
             raise SceneError(f"objects.{i}.type: unknown object type {obj['type']!r}")
 
+    environment = None
+    if isinstance(background, dict):
+        env = _texture({**background, "size": 1.0}, C, "render.background")
+        environment = Environment(texels=env.texels,
+                                  rotate=_array(float(background.get("rotate", 0.0))),
+                                  file=env.file)
     M = len(names)
     light_pos = np.asarray([lt["position"] for lt in lights], dtype=float).reshape(-1, 4)
     light_col = np.asarray(
@@ -431,6 +539,8 @@ def make_scene(
             names=names,
             checker=tuple(checker),
             dielectric=tuple(dielectric),
+            checker_box=tuple(checker_box),
+            **{f"{f}_image": tuple(images[f]) for f in IMAGE_FIELDS},
         ),
         spheres=Spheres(
             center=_array(np.asarray(sph_c, dtype=float).reshape(-1, 3)),
@@ -441,11 +551,15 @@ def make_scene(
             point=_array(np.asarray(pl_p, dtype=float).reshape(-1, 3)),
             normal=_array(np.asarray(pl_n, dtype=float).reshape(-1, 3)),
             material=tuple(pl_m),
+            u_axis=_array(np.asarray(pl_u, dtype=float).reshape(-1, 3)),
         ),
         medium=Medium(eta=_array(float(medium_eta)), T=_array(_colour(medium_T, C, "medium.T"))),
         ambient=_array(_colour(ambient, C, "ambient.color")),
-        background=_array(_colour(background, C, "render.background")),
+        background=_array(_colour(0.0 if environment is not None else background, C,
+                                  "render.background")),
         depth=int(depth),
         spp=int(spp),
         objects=tuple(order),
+        textures=tuple(textures),
+        environment=environment,
     )

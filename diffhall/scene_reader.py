@@ -22,6 +22,7 @@ import numpy as np
 
 from . import values
 from .scene import (
+    CHECKER_FILTERS,
     MATERIAL_FIELDS,
     Scene,
     SceneError,
@@ -29,6 +30,11 @@ from .scene import (
     make_scene,
 )
 from .values import Rule, describe
+
+
+def u_axis_is_valid(normal: Any, u_axis: Any) -> bool:
+    """Whether ``u_axis`` has a part along the plane of ``normal`` (sine above 1e-6)."""
+    return bool(np.any(u_axis)) and _sine(normal, u_axis) > 1e-6
 
 ETA_NAMES: dict[str, float] = {
     "vacuum": 1.0,
@@ -42,7 +48,8 @@ ETA_NAMES: dict[str, float] = {
 """Named refractive indices that ``eta`` may be given as (docs/scene_file.md)."""
 
 FRESNEL_MODES = ("constant", "dielectric")
-OBJECT_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal")}
+OBJECT_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal", "u_axis")}
+REQUIRED_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal")}
 
 _TOP_KEYS = ("render", "camera", "cameras", "ambient", "medium", "lights", "materials",
              "objects")
@@ -117,7 +124,9 @@ def loads_scene(text: str, *, filename: str = "<string>") -> Scene:
         raise SceneError(f"{filename}: arrays or tables nested too deeply to read; a "
                          "scene nests a few levels at most") from None
     try:
-        return _Reader(filename, _key_lines(text)).scene(data)
+        # a file's images are relative to its folder; text's to the working folder
+        folder = None if filename.startswith("<") else Path(filename).parent
+        return _Reader(filename, _key_lines(text), folder).scene(data)
     except RecursionError:
         raise SceneError(f"{filename}: values nested too deeply; a scene nests a few "
                          "levels at most") from None
@@ -203,9 +212,13 @@ def _is_list(value: Any) -> bool:
 class _Reader:
     """Checks one scene's data, key by key, and builds the Scene."""
 
-    def __init__(self, filename: str, lines: dict[Path_, int] | None):
+    def __init__(self, filename: str, lines: dict[Path_, int] | None,
+                 folder: Path | None = None):
         self.filename = filename
+        self.folder = folder  # image paths are relative to it (None: the working folder)
         self.lines = lines or {}
+        # image textures to read once the colour length is known: (spec, path)
+        self.images: list[tuple[dict, Path_]] = []
         self.dtype = jnp.result_type(float)
         self.C: int | None = None  # the colour length, set by the first colour read
         self.C_from: str = ""
@@ -317,7 +330,11 @@ class _Reader:
         if math.isqrt(spp) ** 2 != spp:
             raise self.error(("render", "spp"),
                              f"expected a perfect square (1, 4, 9, 16, ...), got {spp}")
-        background = self.colour(render.get("background", 0.0), ("render", "background"))
+        background = render.get("background", 0.0)
+        if isinstance(background, Mapping):
+            background = self.environment(background, ("render", "background"))
+        else:
+            background = self.colour(background, ("render", "background"))
 
         cameras = self.cameras(data)
 
@@ -330,6 +347,7 @@ class _Reader:
         lights = self.lights(data.get("lights", []))
         materials = self.materials(data.get("materials", {}))
         objects = self.objects(data.get("objects", []), materials)
+        self.read_images()
 
         try:
             return make_scene(
@@ -436,9 +454,12 @@ class _Reader:
                 mat["eta"] = self.eta(spec["eta"], (*path, "eta"))
             if "F_dr" in spec:
                 mat["F_dr"] = self.f_dr(spec["F_dr"], (*path, "F_dr"))
-            for f in ("F_sr", "F_st", "T"):
+            for f in ("F_sr", "F_st"):
                 if f in spec:
-                    mat[f] = self.colour(spec[f], (*path, f))
+                    mat[f] = (self.image(spec[f], (*path, f)) if isinstance(spec[f], Mapping)
+                              else self.colour(spec[f], (*path, f)))
+            if "T" in spec:
+                mat["T"] = self.colour(spec["T"], (*path, "T"))
             if "fresnel" in spec:
                 mode = spec["fresnel"]
                 if mode not in FRESNEL_MODES:
@@ -451,10 +472,12 @@ class _Reader:
     def f_dr(self, value: Any, path: Path_) -> Any:
         if not isinstance(value, Mapping):
             return self.colour(value, path)
-        table = self.table(value, path, ("checker",))
+        if "image" in value:
+            return self.image(value, path)
+        table = self.table(value, path, ("checker", "image", "size"))
         checker_path = (*path, "checker")
         checker = self.table(self.required(table, path, "checker", "{ colors, size }"),
-                             checker_path, ("colors", "size"))
+                             checker_path, ("colors", "size", "filter"))
         colors = self.required(checker, checker_path, "colors", "a list of two colours")
         if not _is_list(colors) or len(colors) != 2:
             raise self.error((*checker_path, "colors"),
@@ -462,7 +485,57 @@ class _Reader:
         colors = [self.colour(c, (*checker_path, "colors", i)) for i, c in enumerate(colors)]
         size = self.number(self.required(checker, checker_path, "size", "a cell size > 0"),
                            (*checker_path, "size"), values.POSITIVE)
-        return {"checker": {"colors": colors, "size": size}}
+        mode = checker.get("filter", "box")
+        if mode not in CHECKER_FILTERS:
+            raise self.error((*checker_path, "filter"), f"unknown filter {_describe(mode)} "
+                                                        "(expected 'box' or 'none')")
+        return {"checker": {"colors": colors, "size": size, "filter": mode}}
+
+    def image_path(self, value: Any, path: Path_) -> Path:
+        if not isinstance(value, str) or not value:
+            raise self.error(path, f"expected the path of an image file (PNG, JPEG, EXR or "
+                                   f"NPY), got {_describe(value)}")
+        file = Path(value)
+        return file if self.folder is None or file.is_absolute() else self.folder / file
+
+    def image(self, value: Any, path: Path_) -> dict[str, Any]:
+        """An image texture ``{ image = FILE, size = [su, sv] }``, read later."""
+        table = self.table(value, path, ("image", "size"))
+        file = self.image_path(self.required(table, path, "image", "an image file"),
+                               (*path, "image"))
+        size = table.get("size", 1.0)
+        if _is_list(size):
+            if len(size) != 2:
+                raise self.error((*path, "size"), f"expected a number > 0 or a list of two "
+                                                  f"(su, sv), got {_describe(size)}")
+            size = [self.number(v, (*path, "size", i), values.POSITIVE)
+                    for i, v in enumerate(size)]
+        else:
+            size = self.number(size, (*path, "size"), values.POSITIVE)
+        spec = {"image": file, "size": size}
+        self.images.append((spec, path))
+        return spec
+
+    def environment(self, value: Any, path: Path_) -> dict[str, Any]:
+        """An environment map ``{ image = FILE, rotate = degrees }``, read later."""
+        table = self.table(value, path, ("image", "rotate"))
+        file = self.image_path(self.required(table, path, "image", "an image file"),
+                               (*path, "image"))
+        rotate = self.number(table.get("rotate", 0.0), (*path, "rotate"), values.COORDINATE)
+        spec = {"image": file, "rotate": rotate}
+        self.images.append((spec, path))
+        return spec
+
+    def read_images(self) -> None:
+        """Read every image texture and environment map, now that the scene's colour
+        length is known; a refusal names the key and line of its ``image``."""
+        from .textures import read_texture  # image decoding: loaded only where used
+
+        C = self.C if self.C is not None else 3
+        for spec, path in self.images:
+            where = self.error((*path, "image"), "").args[0].rstrip(": ")
+            spec["file"] = os.fspath(spec["image"])
+            spec["image"] = read_texture(spec["image"], C, where)
 
     def objects(self, entries: Any, materials: Mapping[str, Any]) -> list[dict[str, Any]]:
         if not _is_list(entries):
@@ -503,6 +576,13 @@ class _Reader:
                     raise self.error((*path, "normal"), "is zero: expected a non-zero "
                                                         "direction (the plane's outside)")
                 obj["normal"] = normal
+                if "u_axis" in entry:
+                    u_axis = self.vector(entry["u_axis"], (*path, "u_axis"))
+                    if not u_axis_is_valid(normal, u_axis):
+                        raise self.error((*path, "u_axis"), f"{u_axis} is zero or parallel "
+                                         "to the normal: expected a direction along the "
+                                         "plane (its normal part is dropped)")
+                    obj["u_axis"] = u_axis
             out.append(obj)
         return out
 

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from . import hall
+from . import hall, textures
 from .fusion_barrier import fusion_barrier
 from .intersect import (
     Primitive,
@@ -30,8 +30,17 @@ from .intersect import (
     nearest_hit,
     offset_origin,
 )
-from .safe import dot, inverse_norm, pow_partials, reflect, refract, safe_norm, safe_normalize
-from .scene import Scene
+from .safe import (
+    dot,
+    inverse_norm,
+    pow_partials,
+    reflect,
+    refract,
+    safe_div,
+    safe_norm,
+    safe_normalize,
+)
+from .scene import IMAGE_FIELDS, Scene
 from .vec import Vec3, select
 
 # --------------------------------------------------------------------- colours
@@ -81,6 +90,9 @@ class ObjectMaterials:
     T: tuple
     checker: list[bool]
     dielectric: list[bool]
+    checker_box: list[bool]  # the checker is box-filtered over the footprint
+    images: dict[str, list[int]]  # per image field, each object's texture (-1: none)
+    curvature: Array  # each object's curvature seen from outside (1/radius, planes 0)
 
 
 def object_materials(scene: Scene) -> ObjectMaterials:
@@ -88,14 +100,27 @@ def object_materials(scene: Scene) -> ObjectMaterials:
     which = list(scene.spheres.material + scene.planes.material)
     # static indices: plain slices (a gather by an index array breaks inside shard_map)
     per_object = lambda x: jnp.stack([x[i] for i in which])  # noqa: E731
+    images = {f: [m.image(f, i) for i in which] for f in IMAGE_FIELDS}
+    F_sr, F_st = per_object(m.F_sr), per_object(m.F_st)
+    for k, texture in enumerate(images["F_st"]):
+        if texture >= 0:
+            # what shadow rays crossing the object see: the image's mean colour, without
+            # a derivative (docs/model.md)
+            mean = jax.lax.stop_gradient(scene.textures[texture].texels.mean(axis=(0, 1)))
+            F_st = F_st.at[k].set(mean)
+    radius = scene.spheres.radius
+    curvature = jnp.concatenate([safe_div(jnp.ones_like(radius), radius),
+                                 jnp.zeros(len(scene.planes.material), radius.dtype)])
     return ObjectMaterials(
         k_dr=per_object(m.k_dr), k_sr=per_object(m.k_sr), k_st=per_object(m.k_st),
         n=per_object(m.n), n_t=per_object(m.n_t), eta=per_object(m.eta),
         checker_size=per_object(m.checker_size),
         F_dr_a=as_colour(per_object(m.F_dr[:, 0])), F_dr_b=as_colour(per_object(m.F_dr[:, 1])),
-        F_sr=as_colour(per_object(m.F_sr)), F_st=as_colour(per_object(m.F_st)),
+        F_sr=as_colour(F_sr), F_st=as_colour(F_st),
         T=as_colour(per_object(m.T)),
         checker=[m.checker[i] for i in which], dielectric=[m.dielectric[i] for i in which],
+        checker_box=[m.checker[i] and m.checker_box[i] for i in which], images=images,
+        curvature=curvature,
     )
 
 
@@ -106,6 +131,53 @@ def checker_parity(P: Vec3, size: Array) -> Array:
     size = jax.lax.stop_gradient(jnp.where(size > 0, size, 1.0))
     cells = jnp.floor(P.x / size) + jnp.floor(P.y / size) + jnp.floor(P.z / size)
     return jnp.mod(cells, 2.0) == 1.0
+
+
+# --------------------------------------------------------------------------- footprints
+
+FOOTPRINT_COS_FLOOR = 1e-3
+"""N·V is floored here where a footprint is stretched by 1/sqrt(N·V): at grazing hits
+the footprint stays finite (at most ~32 cone widths)."""
+
+
+def cone_width(cone: tuple[Array, Array], t: Array) -> Array:
+    """The width across the ray of a cone (width at the origin, spread) after t."""
+    w = cone[0] + cone[1] * t
+    # past a focus the cone opens again
+    return jnp.where(w >= 0, w, -w)
+
+
+def child_cones(s: Surface, spread: Array, T_dir: Vec3) -> tuple[Array, Array]:
+    """The spread angles of the reflected and the transmitted ray's cones at a hit.
+
+    Ray cones: each ray carries one width and one spread angle, not pbrt's four
+    differential vectors. A direction d' = a d + mu N changes across the cone by
+    a dd + mu dN, and the normal turns by curvature × width across it: spread' =
+    a spread + mu curvature width, with a = 1, mu = 2 N·V for the reflection and
+    a = eta_r, mu = eta_r N·V - cos(theta_t) for the transmission (isotropic cones,
+    as in Akenine-Möller et al.'s texture LOD for ray tracing; docs/model.md)."""
+    eta_r = s.eta_near / s.eta_far
+    cos_v = dot(s.N, s.V)
+    bend = s.curvature * s.width
+    reflected = spread + 2.0 * cos_v * bend
+    transmitted = eta_r * spread + (eta_r * cos_v + dot(s.N, T_dir)) * bend
+    return reflected, transmitted
+
+
+def image_colour(scene: Scene, k: int, texture: int, P: Vec3, footprint: Array) -> tuple:
+    """Texture ``texture`` on object k at the hits P, filtered over the footprint."""
+    tex = scene.textures[texture]
+    n_spheres = len(scene.spheres.material)
+    if k < n_spheres:
+        u, v = textures.sphere_uv(P, scene.spheres.center[k], scene.spheres.radius[k],
+                                  tex.size)
+    else:
+        j = k - n_spheres
+        u, v = textures.plane_uv(P, scene.planes.point[j], scene.planes.normal[j],
+                                 scene.planes.u_axis[j], tex.size)
+    levels = textures.mip_levels(tex.texels)
+    return textures.filtered_lookup(levels, u, v, footprint / tex.size[0],
+                                    footprint / tex.size[1])
 
 
 # --------------------------------------------------------------------------- one hit
@@ -136,12 +208,17 @@ class Surface:
     eta_far: Array  # index on the other side
     T_near: tuple  # transmittance on V's side
     T_far: tuple  # transmittance on the other side
+    width: Array  # the ray cone's width at the hit, across the ray
+    footprint: Array  # w, the cone's footprint width on the surface (docs/model.md)
+    curvature: Array  # the surface's curvature on V's side (+1/r convex, planes 0)
 
 
 def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: Vec3, d: Vec3,
-               probes: dict | None = None) -> Surface:
+               cone: tuple[Array, Array], probes: dict | None = None) -> Surface:
     """Trace rays (o, d) to their nearest hits and gather the material there.
 
+    ``cone``: each ray's cone, its width at the origin and its spread angle
+    (docs/model.md's footprints), which decide the footprint that filters textures.
     ``probes`` (see :func:`diffhall.reverse_pass.material_probes`), if given, are added
     to the values looked up: zeros whose cotangents are the per-ray cotangents of those
     values."""
@@ -169,12 +246,33 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
     T_mat, T_med = at_colour(mats.T, "T"), as_colour(scene.medium.T)
     T_near = colour_where(inside, T_mat, T_med)
     T_far = colour_where(inside, T_med, T_mat)
+    width = cone_width(cone, h.t)
+    footprint = width * jax.lax.rsqrt(jnp.maximum(dot(N, V), FOOTPRINT_COS_FLOOR))
+    curvature = by_object(h.index, mats.curvature)
+    curvature = jnp.where(inside, -curvature, curvature)
     F_dr = at_colour(mats.F_dr_a, "F_dr_a")
     checker = any_object(h.index, mats.checker)
     if checker is not None:
-        checker = checker & checker_parity(h.P, by_object(h.index, mats.checker_size))
-        F_dr = colour_where(checker, at_colour(mats.F_dr_b, "F_dr_b"), F_dr)
+        F_dr_b = at_colour(mats.F_dr_b, "F_dr_b")
+        size = by_object(h.index, mats.checker_size)
+        parity = checker & checker_parity(h.P, size)
+        point_sampled = colour_where(parity, F_dr_b, F_dr)
+        box = any_object(h.index, mats.checker_box)
+        if box is not None:
+            weight = textures.checker_weight(h.P, jnp.where(size > 0, size, 1.0), footprint,
+                                             filtered=True)
+            filtered = tuple(a + (b - a) * weight for a, b in zip(F_dr, F_dr_b))
+            F_dr = colour_where(box, filtered, point_sampled)
+        else:
+            F_dr = point_sampled
     F_sr, F_st = at_colour(mats.F_sr, "F_sr"), at_colour(mats.F_st, "F_st")
+    looked_up = {"F_dr": F_dr, "F_sr": F_sr, "F_st": F_st}
+    for field in IMAGE_FIELDS:
+        for k, texture in enumerate(mats.images[field]):
+            if texture >= 0:
+                colour = image_colour(scene, k, texture, h.P, footprint)
+                looked_up[field] = colour_where(h.index == k, colour, looked_up[field])
+    F_dr, F_sr, F_st = looked_up["F_dr"], looked_up["F_sr"], looked_up["F_st"]
     dielectric = any_object(h.index, mats.dielectric)
     if dielectric is not None:
         R = hall.dielectric_reflectance(N, V, eta_near, eta_far)
@@ -184,7 +282,7 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
         t=h.t, P=h.P, N=N, V=V, k_dr=at(mats.k_dr, "k_dr"), k_sr=at(mats.k_sr, "k_sr"),
         k_st=at(mats.k_st, "k_st"), n=at(mats.n, "n"), n_t=at(mats.n_t, "n_t"), F_dr=F_dr,
         F_sr=F_sr, F_st=F_st, eta_near=eta_near, eta_far=eta_far, T_near=T_near,
-        T_far=T_far,
+        T_far=T_far, width=width, footprint=footprint, curvature=curvature,
     ), d.x)
     return Surface(hit=h.hit, index=h.index, **fields)
 
@@ -330,11 +428,14 @@ def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: 
     return {k: colour_where(s.hit, v, 0.0) for k, v in out.items()}, used
 
 
-def spawn(s: Surface) -> tuple[Vec3, Vec3, Vec3, Vec3, Array]:
+def spawn(s: Surface, spread: Array) -> tuple[Vec3, Vec3, Vec3, Vec3, Array, Array, Array]:
     """Each ray's children: reflected origin and direction, transmitted origin and
-    direction, and whether the transmitted ray exists (False under TIR)."""
+    direction, whether the transmitted ray exists (False under TIR), and the
+    reflected and transmitted cones' spreads (:func:`child_cones`; ``spread`` is the
+    parent's; both children's cones start with the parent's ``width``)."""
     R = reflect(s.V, s.N)
     eta_r = s.eta_near / s.eta_far
     T_dir, exists = refract(s.V, s.N, eta_r)
+    spread_r, spread_t = child_cones(s, spread, T_dir)
     return (offset_origin(s.P, s.N, s.N), R, offset_origin(s.P, s.N, -s.N), T_dir,
-            exists)
+            exists, spread_r, spread_t)

@@ -1,0 +1,109 @@
+"""Pixel footprints (docs/model.md): ray cones carried down the tree, the checker
+box-filtered over them, and what that does for a glass sphere resting on a checker
+floor: antialiasing, a loss continuous in eta, and exact derivatives of the filtered
+image.
+
+The scene is data/scenes/glass_on_checker.toml at 32 x 24 pixels: the floor runs to
+the horizon, and the sphere, resting on it, shows it refracted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffhall as dh
+
+SCENE = Path(__file__).resolve().parents[1] / "data" / "scenes" / "glass_on_checker.toml"
+ETA = "materials.glass.eta"
+
+
+def resting(*, filtered: bool = True, spp: int = 1, width: int = 32, height: int = 24):
+    """The resting-sphere scene at a small size, its checker filtered or point-sampled."""
+    scene = dh.load_scene(SCENE)
+    c = scene.cameras[0]
+    camera = dh.make_camera(np.asarray(c.eye), np.asarray(c.look_at), float(c.fov), width,
+                            height, up=np.asarray(c.up))
+    m = scene.materials
+    return scene.replace(cameras=(camera,), spp=spp, materials=dataclasses.replace(
+        m, checker_box=tuple(filtered and box for box in m.checker)))
+
+
+@pytest.fixture(scope="module")
+def render_jit():
+    return jax.jit(dh.render)
+
+
+def test_the_filtered_render_at_one_sample_is_close_to_many_samples(render_jit):
+    reference = np.asarray(render_jit(resting(filtered=False, spp=64)))
+    point = np.asarray(render_jit(resting(filtered=False)))
+    box = np.asarray(render_jit(resting(filtered=True)))
+    point_error = np.mean(np.abs(point - reference))
+    box_error = np.mean(np.abs(box - reference))
+    assert point_error > 0.01  # the floor to the horizon aliases at one sample
+    assert box_error <= 0.25 * point_error, (box_error, point_error)
+
+
+def _loss_curve(filtered: bool, etas: np.ndarray) -> np.ndarray:
+    scene = resting(filtered=filtered)
+    target = dh.render(scene)  # eta = 1.52
+
+    @jax.jit
+    def loss(eta):
+        return jnp.mean((dh.render(scene.set(ETA, eta)) - target) ** 2)
+
+    return np.asarray([float(loss(eta)) for eta in etas])
+
+
+def test_the_loss_is_continuous_in_eta():
+    etas = np.linspace(1.3, 1.6, 200)
+    jumps = {f: np.max(np.abs(np.diff(_loss_curve(f, etas)))) for f in (True, False)}
+    assert jumps[True] * 10 <= jumps[False], jumps
+
+
+def test_eta_derivatives_of_the_filtered_image_equal_central_differences():
+    with jax.enable_x64(True):
+        scene = resting(width=24, height=18)
+        h = 1e-6
+        eta = float(scene.get(ETA))
+        difference = (np.asarray(dh.render(scene.set(ETA, eta + h)))
+                      - np.asarray(dh.render(scene.set(ETA, eta - h)))) / (2 * h)
+        forward = np.asarray(dh.derivative_images(scene, [ETA])[ETA])
+        reverse = np.asarray(jax.jacrev(lambda e: dh.render(scene.set(ETA, e)))(
+            jnp.asarray(eta)))
+        changed = np.abs(difference) > 1e-6
+        assert changed.sum() > 100
+        for name, derivative in (("forward", forward), ("reverse", reverse)):
+            close = np.abs(derivative - difference) <= 1e-4 + 1e-3 * np.abs(difference)
+            share = close[changed].mean()
+            assert share >= 0.95, f"{name} mode agrees at {share:.1%} of the pixels"
+        assert np.all(np.isfinite(forward)) and np.all(np.isfinite(reverse))
+
+
+def test_cones_widen_with_distance_and_with_a_convex_mirror():
+    from diffhall import shading
+    from diffhall.vec import Vec3
+
+    zero = jnp.zeros(3)
+    one = jnp.ones(3)
+    assert np.allclose(shading.cone_width((zero, 0.01 * one), jnp.asarray([1.0, 2.0, 4.0])),
+                       [0.01, 0.02, 0.04])
+    # past a focus (a negative spread) the cone opens again
+    assert np.allclose(shading.cone_width((0.02 * one, -0.01 * one),
+                                          jnp.asarray([1.0, 2.0, 3.0])), [0.01, 0.0, 0.01])
+    # at normal incidence on a convex mirror of radius r a parallel beam of width w
+    # reflects into a cone of spread 2 w / r; a plane leaves it parallel
+    N = Vec3(zero, one, zero)
+    s = dataclasses.make_dataclass("S", ["eta_near", "eta_far", "N", "V", "curvature",
+                                         "width"])(
+        one, 1.5 * one, N, N, jnp.asarray([1.0, 0.5, 0.0]), 0.1 * one)
+    reflected, transmitted = shading.child_cones(s, jnp.zeros(3), -N)
+    np.testing.assert_allclose(reflected, [0.2, 0.1, 0.0], rtol=1e-6)
+    # entering glass through a convex surface converges: (1/1.5 - 1) w / r
+    np.testing.assert_allclose(transmitted, (1 / 1.5 - 1) * np.array([0.1, 0.05, 0.0]),
+                               rtol=1e-5, atol=1e-9)
