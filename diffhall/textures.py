@@ -23,7 +23,7 @@ Conventions:
   level, linear in the fraction between them. u always repeats; v repeats, or for an
   environment map clamps to the edge rows. The result is continuous in u, v, the
   widths and every texel.
-- **Checker.** The box-filtered checker averages §3's point-sampled checker over the
+- **Checker.** The box-filtered checker averages the point-sampled checker (docs/model.md) over the
   cube of side w centred at P, in closed form (a product of three box-filtered square
   waves), so it moves continuously with P and w.
 """
@@ -87,7 +87,7 @@ def _triangle(y: Array, p: Array) -> Array:
 def checker_weight(P: Vec3, size: Array, w: Array, filtered: bool) -> Array:
     """The weight in [0, 1] of the checker's second colour ``colors[1]`` at P.
 
-    ``filtered=False``: §3's point sample, 1 where (floor(Px/size) + floor(Py/size) +
+    ``filtered=False``: the point sample, 1 where (floor(Px/size) + floor(Py/size) +
     floor(Pz/size)) mod 2 == 1, else 0, with no derivative. ``filtered=True``: its
     mean over the cube of side w centred at P, (1 - sx sy sz) / 2 with each factor
     :func:`square_wave_box` (where w is below a millionth of a cell, the point sample).
@@ -106,15 +106,38 @@ def checker_weight(P: Vec3, size: Array, w: Array, filtered: bool) -> Array:
 # --------------------------------------------------------------------------- image textures
 
 
-def _area_weights(n: int) -> np.ndarray:
-    """(m, n), m = max(1, ceil(n / 2)): row i the overlap of [i n/m, (i+1) n/m] with each
-    texel [j, j + 1], over the span's length, so each row sums to 1."""
-    m = max(1, -(-n // 2))
-    span = n / m
-    lo = np.arange(m)[:, None] * span
-    hi = lo + span
-    j = np.arange(n)[None, :]
-    return np.clip(np.minimum(hi, j + 1) - np.maximum(lo, j), 0.0, None) / span
+def _odd_taps(n: int) -> np.ndarray:
+    """(3, m) weights, m = (n + 1) / 2 for odd n: span i, [i n/m, (i+1) n/m], is at
+    most 2 texels long and meets texels 2i - 1, 2i, 2i + 1 only (texel -1 and texel n
+    with weight 0); each weight the overlap over the span's length."""
+    m = (n + 1) // 2
+    i = np.arange(m)[None, :]
+    j = 2 * i - 1 + np.arange(3)[:, None]
+    lo, hi = i * n / m, (i + 1) * n / m
+    return np.clip(np.minimum(hi, j + 1) - np.maximum(lo, j), 0.0, None) / (n / m)
+
+
+def _downsample(level: Array, axis: int) -> Array:
+    """Area means along ``axis`` (0 rows, 1 columns) onto max(1, ceil(n / 2)) texels."""
+    n = level.shape[axis]
+    if n == 1:
+        return level
+    if n % 2 == 0:
+        return 0.5 * (jax.lax.slice_in_dim(level, 0, n, 2, axis)
+                      + jax.lax.slice_in_dim(level, 1, n, 2, axis))
+    # strided slices of the texels with a zero texel at each end, no gathers: their
+    # transposes in the gradient are pads, not scatters
+    m = (n + 1) // 2
+    padding = [(0, 0)] * level.ndim
+    padding[axis] = (1, 1)
+    padded = jnp.pad(level, padding)
+    shape = [1] * level.ndim
+    shape[axis] = m
+    out = 0.0
+    for k, w in enumerate(_odd_taps(n)):
+        tap = jax.lax.slice_in_dim(padded, k, k + 2 * m - 1, 2, axis)
+        out = out + jnp.asarray(w, level.dtype).reshape(shape) * tap
+    return out
 
 
 def mip_levels(texels: Array) -> list[Array]:
@@ -122,15 +145,14 @@ def mip_levels(texels: Array) -> list[Array]:
     max(1, ceil(h/2)) x max(1, ceil(w/2)) area means of the one before, down to 1 x 1.
 
     Odd sizes get fractional weights (a texel of a 5-row level spans 5/3 rows of it):
-    exact area means, so the mean of every level is the image's mean. Each level is two
-    small matrix products, differentiable in the texels.
+    exact area means, so the mean of every level is the image's mean. A span meets at
+    most 3 texels, so each level is a few weighted strided slices per axis (static
+    weights), linear in the texels' count and differentiable in them.
     """
     level = jnp.asarray(texels)
     levels = [level]
     while level.shape[0] > 1 or level.shape[1] > 1:
-        rows = jnp.asarray(_area_weights(level.shape[0]), level.dtype)
-        cols = jnp.asarray(_area_weights(level.shape[1]), level.dtype)
-        level = jnp.einsum("ij,jkc,lk->ilc", rows, level, cols)
+        level = _downsample(_downsample(level, 0), 1)
         levels.append(level)
     return levels
 
@@ -160,15 +182,20 @@ def filtered_lookup(levels: list[Array], u: Array, v: Array, width_u: Array,
     frac = lam - lower
     l0 = lower.astype(jnp.int32)
     l1 = jnp.minimum(l0 + 1, last)
-    c0 = _bilinear(flat, table, l0, u, v, wrap_v)
-    c1 = _bilinear(flat, table, l1, u, v, wrap_v)
-    colour = c0 + frac * (c1 - c0)
+    i0, a0 = _bilinear_taps(table, l0, u, v, wrap_v)
+    i1, a1 = _bilinear_taps(table, l1, u, v, wrap_v)
+    # one gather of all eight texels (and one scatter-add in its transpose)
+    texels = jnp.take(flat, jnp.stack(i0 + i1), axis=1, mode="clip")  # (C, 8, *shape)
+    weights = [(1.0 - frac) * a for a in a0] + [frac * a for a in a1]
+    # summed term by term, not as a reduction over the short axis (see diffhall.vec)
+    colour = sum(weights[k] * texels[:, k] for k in range(8))
     return tuple(colour[c] for c in range(C))
 
 
-def _bilinear(flat: Array, table: tuple[Array, Array, Array], level: Array, u: Array,
-              v: Array, wrap_v: bool) -> Array:
-    """Bilinear interpolation in ``level`` (per ray) of the laid-out levels; (C, *shape)."""
+def _bilinear_taps(table: tuple[Array, Array, Array], level: Array, u: Array, v: Array,
+                   wrap_v: bool) -> tuple[list[Array], list[Array]]:
+    """The flat indices and bilinear weights of the four texels around (u, v) in
+    ``level`` (per ray) of the laid-out levels."""
     h, w, offset = (t[level] for t in table)
     hf, wf = h.astype(u.dtype), w.astype(u.dtype)
     # reduced to one repeat first, so that u w keeps its fraction at large u
@@ -188,13 +215,9 @@ def _bilinear(flat: Array, table: tuple[Array, Array, Array], level: Array, u: A
     else:
         i1 = jnp.clip(i0 + 1, 0, h - 1)
         i0 = jnp.clip(i0, 0, h - 1)
-
-    def at(i, j):
-        return jnp.take(flat, offset + i * w + j, axis=1, mode="clip")
-
-    top = at(i0, j0) + fx * (at(i0, j1) - at(i0, j0))
-    bottom = at(i1, j0) + fx * (at(i1, j1) - at(i1, j0))
-    return top + fy * (bottom - top)
+    index = [offset + i * w + j for i in (i0, i1) for j in (j0, j1)]
+    weight = [wy * wx for wy in (1.0 - fy, fy) for wx in (1.0 - fx, fx)]
+    return index, weight
 
 
 def srgb_to_linear(x: Array) -> Array:
@@ -255,20 +278,24 @@ def plane_uv(P: Vec3, point: Array, normal: Array, u_axis: Array,
              size: Array) -> tuple[Array, Array]:
     """(u, v) in repeats of P on a plane: u along ``u_axis`` (its normal component
     removed), v along normal × u, both from ``point``; ``size`` = (su, sv) world units
-    per repeat."""
-    n = _unit(normal)
+    per repeat.
+
+    ``point``, ``normal``, ``u_axis`` have shape (3,), or (..., 3) per ray; ``size``
+    (2,) or (..., 2). The normal need not be unit length.
+    """
+    n = _unit(jnp.asarray(normal))
     a = jnp.asarray(u_axis)
-    a = a - jnp.sum(a * n) * n
+    a = a - dot(a, n) * n
     u_hat = Vec3.of(_unit(a))
     v_hat = cross(Vec3.of(n), u_hat)
-    point = jnp.asarray(point)
-    rel = Vec3(P.x - point[0], P.y - point[1], P.z - point[2])
-    return safe_div(dot(rel, u_hat), size[0]), safe_div(dot(rel, v_hat), size[1])
+    rel = P - Vec3.of(point)
+    size = jnp.asarray(size)
+    return safe_div(dot(rel, u_hat), size[..., 0]), safe_div(dot(rel, v_hat), size[..., 1])
 
 
 def _unit(a: Array) -> Array:
-    a = jnp.asarray(a)
-    return a * inverse_norm(a)[..., 0]
+    """a / |a| over the last axis (the zero vector stays 0)."""
+    return a * inverse_norm(a)
 
 
 def default_u_axis(normal: ArrayLike) -> np.ndarray:
@@ -276,7 +303,7 @@ def default_u_axis(normal: ArrayLike) -> np.ndarray:
     plane, or the world z axis where the normal is within 1e-3 radians of ±x.
 
     A floor (normal +y) gets u = +x and v = normal × u = -z: the image upright to a
-    camera on +z looking along -z.
+    camera on +z looking along -z. The normal must be nonzero (the scene refuses 0).
     """
     n = np.asarray(normal, dtype=np.float64)
     n = n / np.linalg.norm(n)
@@ -311,13 +338,15 @@ def sphere_uv(P: Vec3, center: Array, radius: Array, size: Array) -> tuple[Array
     Longitude phi = atan2(x, z) of p = P - center is 0 on the +z side, pi/2 on +x, with
     the seam on the -z side; latitude is pi/2 at the north (+y) pole. u = radius phi / su,
     v = radius lat / sv, so su = 2 pi r, sv = pi r puts the image on the sphere once. At
-    the poles the longitude is 0 with derivative 0 (it is undefined there).
+    the poles the longitude is 0 with derivative 0 (it is undefined there). ``center``
+    is (3,) or (..., 3) per ray, ``size`` (2,) or (..., 2).
     """
-    center = jnp.asarray(center)
     # the angles do not depend on p's length: no division by the radius
-    p = Vec3(P.x - center[0], P.y - center[1], P.z - center[2])
+    p = P - Vec3.of(center)
     phi = _atan2(p.x, p.z)
-    return safe_div(radius * phi, size[0]), safe_div(radius * _latitude(p), size[1])
+    size = jnp.asarray(size)
+    return (safe_div(radius * phi, size[..., 0]),
+            safe_div(radius * _latitude(p), size[..., 1]))
 
 
 def environment_uv(d: Vec3, rotate_degrees: Array) -> tuple[Array, Array]:
