@@ -76,6 +76,9 @@ class Reference:
             m = {**defaults, **fields}
             mat = {k: float(m[k]) for k in ("k_dr", "k_sr", "k_st", "n", "n_t", "eta")}
             if isinstance(m["F_dr"], dict):
+                if m["F_dr"]["checker"].get("filter", "none") != "none":
+                    raise ValueError("the reference samples checkers at a point: "
+                                     "filter = 'none' only")
                 mat["checker"] = ([colour(c) for c in m["F_dr"]["checker"]["colors"]],
                                   float(m["F_dr"]["checker"]["size"]))
                 mat["F_dr"] = None
@@ -302,11 +305,21 @@ def render(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     return Reference(spec).render()
 
 
+def point_sampled(material: dict[str, Any]) -> dict[str, Any]:
+    """A material spec whose checker, if any, is point-sampled (filter = "none")."""
+    F_dr = material.get("F_dr")
+    if not isinstance(F_dr, dict):
+        return material
+    return {**material, "F_dr": {"checker": {**F_dr["checker"], "filter": "none"}}}
+
+
 def scene_from_spec(spec: dict[str, Any]):
     """The diffhall Scene for a spec (glue: the reference itself never uses diffhall)."""
     import diffhall as dh
 
     kw = dict(spec)
+    # the reference samples a checker at the hit point: filter = "none" (docs/model.md)
+    kw["materials"] = {name: point_sampled(m) for name, m in kw["materials"].items()}
     cam = dict(kw.pop("camera"))
     camera = dh.make_camera(cam.pop("eye"), cam.pop("look_at"), cam.pop("fov"),
                             cam.pop("width"), cam.pop("height"), **cam)
