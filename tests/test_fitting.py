@@ -35,24 +35,22 @@ def plastic(k_dr=0.7, k_sr=0.4, n=30.0, *, width=W, ambient=0.1):
 
 
 def glass(eta=1.52, k_st=0.8, F_st=(0.9, 0.95, 0.85), *, width=W):
-    """(b) A glass sphere sunk into a checker floor, seen from above (depth 2).
+    """(b) A glass sphere resting on a checker floor, seen at an angle (depth 2).
 
-    The floor cuts the sphere, so the rays refracted into it land on the floor
-    inside the sphere or close by, all on one checker cell: the renderer has no
-    gradient across a checker edge, and refracted rays that crossed edges as eta
-    moved would make the loss piecewise constant there (see README, Fitting).
-    """
+    The floor seen through the sphere is what determines eta: its checker is
+    box-filtered over the rays' footprints, so the loss changes smoothly as eta
+    moves the refracted rays across cell edges (docs/model.md)."""
     return dh.make_scene(
-        cameras=dh.make_camera([2.0, 6.0, 6.5], [2.0, -0.3, 2.0], 45.0, width, width),
+        cameras=dh.make_camera([2.0, 1.6, 6.5], [2.0, -0.2, 2.0], 40.0, width, width),
         materials={
             "glass": dict(k_sr=0.1, k_st=k_st, n=50.0, n_t=20.0, eta=eta, F_st=list(F_st),
                           T=[0.5, 0.6, 0.7], fresnel="dielectric"),
             "floor": dict(k_dr=0.9, F_dr={"checker": {"colors": [[0.2, 0.2, 0.2],
                                                                  [0.9, 0.9, 0.9]],
-                                                      "size": 4.0}}),
+                                                      "size": 0.8}}),
         },
         objects=[dict(type="sphere", center=[2.0, 0.0, 2.0], radius=1.0, material="glass"),
-                 dict(type="plane", point=[0.0, -0.3, 0.0], normal=[0.0, 1.0, 0.0],
+                 dict(type="plane", point=[0.0, -1.0, 0.0], normal=[0.0, 1.0, 0.0],
                       material="floor")],
         lights=[dict(position=[3.5, 4.0, 3.0, 1.0], color=[1.0, 1.0, 1.0])],
         ambient=0.1, background=[0.3, 0.4, 0.5], depth=2,
