@@ -17,7 +17,10 @@ times of the compiled function after one warm-up call; ``median_s`` is their med
 instead (:mod:`benchmarks.process`).
 
 ``python -m benchmarks.cases interleaved SIZE`` instead times forward, gradient,
-gradient_shading and jacobian side by side in one process (:func:`run_interleaved`).
+gradient_shading and jacobian side by side in one process (:func:`run_interleaved`);
+``python -m benchmarks.cases footprints SIZE`` times forward, gradient and jacobian
+with the checker box-filtered over the footprints and point-sampled
+(:func:`run_footprints`).
 """
 
 from __future__ import annotations
@@ -257,9 +260,52 @@ def run_interleaved(size: int, repeats: int, scene_path: Path) -> dict:
                               for k, v in times.items()})
 
 
+FOOTPRINT_CASES = ("forward", "gradient", "jacobian")
+"""The cases :func:`run_footprints` times with the checker filtered and point-sampled."""
+
+
+def point_sampled(scene):
+    """The scene with every checker point-sampled (filter = "none")."""
+    m = scene.materials
+    return scene.replace(materials=dataclasses.replace(m, checker_box=(False,) * len(m.names)))
+
+
+def run_footprints(size: int, repeats: int, scene_path: Path) -> dict:
+    """What footprints and the box filter cost: forward, gradient and jacobian of the
+    scene as written (its checkers box-filtered over the rays' footprints) and with
+    filter = "none", compiled in one process and timed round-robin as
+    :func:`run_interleaved` does. ``ratio_median``: per case, the median over rounds of
+    the filtered time / the point-sampled one."""
+    import jax
+
+    import diffhall as dh
+
+    filtered = load_bench_scene(size, scene_path)
+    scenes = {"box": filtered, "none": point_sampled(filtered)}
+    jit = functools.partial(jax.jit, compiler_options=dh.COMPILER_OPTIONS or None)
+    runs = {}
+    for case in FOOTPRINT_CASES:
+        for name, scene in scenes.items():
+            fn, args = case_function(case, scene, jit)
+            runs[case, name] = (fn.lower(*args).compile(), args)
+    for fn, args in runs.values():
+        jax.block_until_ready(fn(*args))  # warm-up
+    times = {k: [] for k in runs}
+    for _ in range(repeats):
+        for k, (fn, args) in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[k].append(time.perf_counter() - t)
+    return dict(case="footprints", size=size, repeats=repeats,
+                median_s={f"{c}_{n}": statistics.median(v) for (c, n), v in times.items()},
+                ratio_median={c: statistics.median(
+                    a / b for a, b in zip(times[c, "box"], times[c, "none"]))
+                    for c in FOOTPRINT_CASES})
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("case", choices=(*CASES, "interleaved"))
+    p.add_argument("case", choices=(*CASES, "interleaved", "footprints"))
     p.add_argument("size", type=int)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--scene", type=Path, default=BENCH_SCENE)
@@ -273,6 +319,8 @@ def main(argv: list[str] | None = None) -> None:
         out = run_process(a.size, a.repeats, a.scene)
     elif a.case == "interleaved":
         out = run_interleaved(a.size, a.repeats, a.scene)
+    elif a.case == "footprints":
+        out = run_footprints(a.size, a.repeats, a.scene)
     else:
         out = run_case(a.case, a.size, a.repeats, a.scene, opts)
     sys.stdout.flush()

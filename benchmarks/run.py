@@ -26,7 +26,11 @@ What each figure counts:
   gradient_shading and jacobian compiled in one process per size and timed
   round-robin, each round's ratios to its own forward run, and their medians.
   Separate processes run minutes apart, and on a shared machine their speed drifts;
-  these ratios compare runs seconds apart.
+  these ratios compare runs seconds apart;
+- footprints (``--footprint-repeats``, 0 to skip): forward, gradient and jacobian of
+  the scene with its checker box-filtered over the rays' footprints and with
+  filter = "none", timed round-robin in one process per size, and the medians of each
+  round's ratio.
 """
 
 from __future__ import annotations
@@ -63,6 +67,8 @@ TARGETS = {  # issue 8, on the 2-core reference machine
     "process_render_warm_s": 1.5,
     "process_fit_cold_s": 10.0,
     "process_help_s": 0.5,
+    # issue 19: footprints and the box filter, against the point-sampled checker
+    "footprints_forward_ratio": 1.15,
 }
 
 
@@ -86,7 +92,7 @@ def _subprocess_json(args: list[str], timeout: float) -> dict:
 
 
 def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=None,
-            interleaved_repeats=0) -> dict:
+            interleaved_repeats=0, footprint_repeats=0) -> dict:
     results = []
 
     def keep(r):  # each finished case is on disk at once, so a long run loses nothing
@@ -129,6 +135,14 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
             ["benchmarks.cases", "interleaved", str(size), "--repeats",
              str(interleaved_repeats), "--scene", str(scene)], timeout))
         interleaved[-1].setdefault("size", size)
+    footprints = []
+    for size in sizes if footprint_repeats else ():
+        print(f"  running forward, gradient and jacobian with the checker filtered and "
+              f"point-sampled at {size}x{size} ...", file=sys.stderr, flush=True)
+        footprints.append(_subprocess_json(
+            ["benchmarks.cases", "footprints", str(size), "--repeats",
+             str(footprint_repeats), "--scene", str(scene)], timeout))
+        footprints[-1].setdefault("size", size)
     peer_result = None
     if peer:
         peer_size = 256 if 256 in sizes else max(sizes)
@@ -136,7 +150,8 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
               flush=True)
         peer_result = _subprocess_json(["benchmarks.mitsuba_peer", str(peer_size),
                                         str(repeats)], timeout)
-    return {"results": results, "interleaved": interleaved, "peer": peer_result}
+    return {"results": results, "interleaved": interleaved, "footprints": footprints,
+            "peer": peer_result}
 
 
 def summarise(report: dict) -> dict:
@@ -196,6 +211,10 @@ def summarise(report: dict) -> dict:
             for case in (c for c in r["ratio_median"] if f"{c}_over_forward" in TARGETS):
                 check(f"{case} / forward, interleaved ({r['size']}²)", r["ratio_median"][case],
                       TARGETS[f"{case}_over_forward"])
+    for r in report.get("footprints", []):
+        if "error" not in r:
+            check(f"forward with footprints / without, interleaved ({r['size']}²)",
+                  r["ratio_median"]["forward"], TARGETS["footprints_forward_ratio"])
     compile_size = 256 if get("forward", 256, "compile_s") is not None else min(
         (r["size"] for r in ok), default=None)
     check(f"compile forward ({compile_size}²) [s]",
@@ -276,6 +295,17 @@ def print_table(report: dict, file=sys.stdout) -> None:
             f"{k} {r['median_s'][k]:.4f}" + ("" if k == "forward" else
                                              f" (× {r['ratio_median'][k]:.2f})")
             for k in r["median_s"]), file=file)
+    footprints = report.get("footprints") or []
+    if footprints:
+        print("\nFootprints: the checker box-filtered (box) and point-sampled (none), "
+              "interleaved (median s; median of each round's box / none):", file=file)
+    for r in footprints:
+        if "error" in r:
+            print(f"  {r['size']}²: ERROR {r['error'][:60]}", file=file)
+            continue
+        print(f"  {r['size']}², {r['repeats']} rounds: " + ", ".join(
+            f"{c} {r['median_s'][c + '_box']:.4f} / {r['median_s'][c + '_none']:.4f} "
+            f"(× {r['ratio_median'][c]:.3f})" for c in r["ratio_median"]), file=file)
     peer = report.get("peer")
     print("", file=file)
     if peer is None:
@@ -321,6 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--interleaved-repeats", type=int, default=9,
                    help="rounds of forward, gradient, gradient_shading and jacobian timed "
                         "side by side in one process per size (0: don't)")
+    p.add_argument("--footprint-repeats", type=int, default=7,
+                   help="rounds of forward, gradient and jacobian with the checker "
+                        "box-filtered and point-sampled, side by side per size (0: don't)")
     p.add_argument("--timeout", type=float, default=1800, help="seconds per case")
     a = p.parse_args(argv)
     sizes = [int(s) for s in a.sizes.split(",") if s]
@@ -331,7 +364,8 @@ def main(argv: list[str] | None = None) -> int:
     started = time.time()
     a.out.parent.mkdir(parents=True, exist_ok=True)
     report = run_all(sizes, cases, a.repeats, a.scene, not a.no_peer, a.legacy_size,
-                     a.timeout, partial=a.out, interleaved_repeats=a.interleaved_repeats)
+                     a.timeout, partial=a.out, interleaved_repeats=a.interleaved_repeats,
+                     footprint_repeats=a.footprint_repeats)
     report = summarise(report)
     report["machine"] = dict(platform=platform.platform(), python=platform.python_version(),
                              cpus=os.cpu_count(), load_average=os.getloadavg())
