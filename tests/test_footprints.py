@@ -70,12 +70,14 @@ def test_the_loss_is_continuous_in_eta():
     etas = np.linspace(1.3, 1.6, 200)
     jumps = {f: np.abs(np.diff(_loss_curve(f, etas))) for f in (True, False)}
     # a checker edge crossing a pixel, point-sampled, moves the loss by ~1e-4 here: with
-    # the filter most of those steps are gone; what still jumps are the edges no
-    # texture filter smooths (the horizon and the sphere's rim seen through the glass)
+    # the filter most of those steps are gone; what still steps are the edges no
+    # texture filter smooths (the horizon seen through the top of the sphere)
     big = {f: int(np.sum(j > 1e-4)) for f, j in jumps.items()}
-    assert big[True] * 5 <= big[False], big
+    assert big[True] * 10 <= big[False], big
     p90 = {f: np.percentile(j, 90) for f, j in jumps.items()}
     assert p90[True] * 5 <= p90[False], p90
+    largest = {f: np.max(j) for f, j in jumps.items()}
+    assert largest[True] * 5 <= largest[False], largest
 
 
 def test_eta_derivatives_of_the_filtered_image_equal_central_differences():
