@@ -190,3 +190,25 @@ def test_a_bad_texture_exits_2_from_the_command_line(folder, tmp_path):
     assert result.returncode == 2
     assert "missing.png" in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "out.png").exists()
+
+
+def test_a_sphere_wears_its_image_by_longitude_and_latitude():
+    # left half red, right half blue; su = 2 pi r, sv = pi r: the image once around
+    half = np.zeros((8, 16, 3))
+    half[:, :8, 0] = 1.0
+    half[:, 8:, 2] = 1.0
+    r = 1.0
+    scene = dh.make_scene(
+        cameras=dh.make_camera([0.0, 0.0, 4.0], [0.0, 0.0, 0.0], 30.0, 16, 16),
+        materials={"ball": dict(k_dr=1.0, F_dr={"image": half,
+                                                "size": [2 * np.pi * r, np.pi * r]})},
+        objects=[dict(type="sphere", center=[0.0, 0.0, 0.0], radius=r, material="ball")],
+        ambient=1.0)
+    image = np.asarray(dh.render(scene))
+    # seen from +z: longitude 0 faces the camera; u = phi / (2 pi) wraps, so the right
+    # of the sphere (phi > 0, +x) shows u in (0, 0.25): the red half of the image, and
+    # the left (phi < 0) shows u in (0.75, 1): the blue half
+    right, left = image[8, 11], image[8, 4]
+    assert right[0] > 0.9 and right[2] < 0.1, right
+    assert left[2] > 0.9 and left[0] < 0.1, left
+    assert np.all(np.isfinite(image))
