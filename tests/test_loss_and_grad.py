@@ -32,16 +32,26 @@ def materials(scene):
     return scene.materials
 
 
-def _reference(scene, target, pixel_loss, wrt):
-    """jax.value_and_grad of the same loss of one untiled render."""
+def _reference(scene, target, pixel_loss, wrt, whole=True):
+    """jax.value_and_grad of the same loss of one untiled render.
+
+    With ``whole``, with respect to the whole scene, then the part of that gradient
+    that ``wrt`` picks: ``wrt`` picks leaves of the scene, so the derivative with
+    respect to them is their part of the whole gradient, and the float64 tests share
+    one linearised and transposed render per scene structure (JAX caches them by the
+    render's jaxpr and which of its inputs are differentiated). Without, with respect
+    to the part alone."""
     C = target.shape[-1]
 
     def loss(part):
-        s = part if wrt is None else eqx.tree_at(wrt, scene, part)
+        s = part if wrt is None or whole else eqx.tree_at(wrt, scene, part)
         image = dh.render(s, tile_size=10_000)
         return jnp.mean(pixel_loss(image.reshape(-1, C), target.reshape(-1, C)))
 
-    return jax.value_and_grad(loss)(scene if wrt is None else wrt(scene))
+    if wrt is None or not whole:
+        return jax.value_and_grad(loss)(scene if wrt is None else wrt(scene))
+    value, grad = jax.value_and_grad(loss)(scene)
+    return value, wrt(grad)
 
 
 def _assert_same(grad, reference):
@@ -118,7 +128,8 @@ def test_float32_default_is_finite_and_close():
     scene = small_scene(16, 16, depth=2)
     target = dh.render(scene.set("materials.red.k_dr", 0.5))
     loss, grad = dh.loss_and_grad(scene, target, wrt=materials, tile_size=100)
-    want_loss, want_grad = _reference(scene, target, dh.squared_error, materials)
+    want_loss, want_grad = _reference(scene, target, dh.squared_error, materials,
+                                      whole=False)  # float32: a program of its own
     assert grad.k_dr.dtype == jnp.float32
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(grad))
     np.testing.assert_allclose(float(loss), float(want_loss), rtol=1e-4)
