@@ -16,7 +16,7 @@ def test_benchmark_command_writes_json(tmp_path):
     p = subprocess.run(
         [sys.executable, "-m", "benchmarks", "--sizes", "16", "--cases",
          "forward,gradient,jacobian", "--repeats", "1", "--no-peer", "--legacy-size", "0",
-         "--interleaved-repeats", "2", "--out", str(out)],
+         "--interleaved-repeats", "2", "--footprint-repeats", "0", "--out", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )
     assert p.returncode == 0, p.stderr + p.stdout
@@ -39,3 +39,32 @@ def test_benchmark_command_writes_json(tmp_path):
     assert interleaved["ratio_median"]["forward"] == 1.0
     assert interleaved["ratio_median"]["jacobian"] > 0
     assert "gradient / forward, interleaved (16²)" in {c["target"] for c in report["targets"]}
+
+
+def test_the_footprint_case_reaches_the_table_and_its_target():
+    # the footprints case's own run is left out above (six more compilations); its
+    # report, as benchmarks.cases writes it, is summarised and printed here
+    import io
+
+    from benchmarks import run
+
+    footprint = dict(case="footprints", size=256, repeats=3,
+                     median_s={"forward_box": 0.055, "forward_none": 0.05,
+                               "gradient_box": 0.2, "gradient_none": 0.19,
+                               "jacobian_box": 0.3, "jacobian_none": 0.28},
+                     ratio_median={"forward": 1.1, "gradient": 1.05, "jacobian": 1.07})
+    report = run.summarise({"results": [], "interleaved": [], "footprints": [footprint],
+                            "peer": None})
+    (target,) = [c for c in report["targets"] if "footprints" in c["target"]]
+    assert target["value"] == 1.1 and target["limit"] == 1.15 and target["met"] is True
+    text = io.StringIO()
+    run.print_table(report, file=text)
+    assert "forward 0.0550 / 0.0500 (× 1.100)" in text.getvalue()
+
+
+def test_point_sampled_turns_every_checker_filter_off():
+    from benchmarks.cases import load_bench_scene, point_sampled
+
+    scene = load_bench_scene(8)
+    assert any(scene.materials.checker_box)
+    assert not any(point_sampled(scene).materials.checker_box)
