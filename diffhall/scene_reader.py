@@ -496,7 +496,9 @@ class _Reader:
             raise self.error(path, f"expected the path of an image file (PNG, JPEG, EXR or "
                                    f"NPY), got {_describe(value)}")
         file = Path(value)
-        return file if self.folder is None or file.is_absolute() else self.folder / file
+        # absolute and normalised: the scene names its images the same way wherever
+        # the file that refers to them lies (a saved copy elsewhere included)
+        return Path(os.path.abspath(file if self.folder is None else self.folder / file))
 
     def image(self, value: Any, path: Path_) -> dict[str, Any]:
         """An image texture ``{ image = FILE, size = [su, sv] }``, read later."""

@@ -254,7 +254,7 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
     checker = any_object(h.index, mats.checker)
     if checker is not None:
         F_dr_b = at_colour(mats.F_dr_b, "F_dr_b")
-        size = by_object(h.index, mats.checker_size)
+        size = at(mats.checker_size, "checker_size")
         parity = checker & checker_parity(h.P, size)
         point_sampled = colour_where(parity, F_dr_b, F_dr)
         box = any_object(h.index, mats.checker_box)
@@ -287,10 +287,11 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
     return Surface(hit=h.hit, index=h.index, **fields)
 
 
-PROBED = ("k_dr", "k_sr", "k_st", "n", "n_t", "eta", "F_dr_a", "F_dr_b", "F_sr", "F_st", "T")
+PROBED = ("k_dr", "k_sr", "k_st", "n", "n_t", "eta", "checker_size", "F_dr_a", "F_dr_b",
+          "F_sr", "F_st", "T")
 """The material fields looked up per ray at the hits, which the reverse pass probes
-(:func:`diffhall.reverse_pass.material_probes`; ``checker_size`` only decides the
-checker's parity: it has no derivative)."""
+(:func:`diffhall.reverse_pass.material_probes`; ``checker_size`` has a derivative
+where the checker is box-filtered, and none where it is point-sampled)."""
 
 
 def material_table(mats: ObjectMaterials) -> dict:
