@@ -34,6 +34,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 BENCH_SCENE = Path(__file__).resolve().parent.parent / "data" / "scenes" / "bench.toml"
 
@@ -229,6 +230,22 @@ INTERLEAVED = ("forward", "gradient", "gradient_shading", "jacobian")
 """The cases :func:`run_interleaved` times side by side."""
 
 
+def _round_robin(runs: dict, repeats: int) -> dict[Any, list[float]]:
+    """Wall-clock times of each compiled ``(fn, args)`` of ``runs``, after one warm-up
+    call each: ``repeats`` rounds, each running every one of them once."""
+    import jax
+
+    for fn, args in runs.values():
+        jax.block_until_ready(fn(*args))  # warm-up
+    times: dict[Any, list[float]] = {k: [] for k in runs}
+    for _ in range(repeats):
+        for k, (fn, args) in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[k].append(time.perf_counter() - t)
+    return times
+
+
 def run_interleaved(size: int, repeats: int, scene_path: Path) -> dict:
     """forward, gradient and gradient_shading (``dh.loss_and_grad``) and jacobian
     (``dh.derivative_images``), compiled in one process and timed round-robin: each
@@ -245,14 +262,7 @@ def run_interleaved(size: int, repeats: int, scene_path: Path) -> dict:
         fn, args = case_function(
             case, scene, functools.partial(jax.jit, compiler_options=dh.COMPILER_OPTIONS or None))
         runs[case] = (fn.lower(*args).compile(), args)
-    for fn, args in runs.values():
-        jax.block_until_ready(fn(*args))  # warm-up
-    times = {k: [] for k in runs}
-    for _ in range(repeats):
-        for k, (fn, args) in runs.items():
-            t = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            times[k].append(time.perf_counter() - t)
+    times = _round_robin(runs, repeats)
     return dict(case="interleaved", size=size, repeats=repeats,
                 compiler_options=dh.COMPILER_OPTIONS, times_s=times,
                 median_s={k: statistics.median(v) for k, v in times.items()},
@@ -288,14 +298,7 @@ def run_footprints(size: int, repeats: int, scene_path: Path) -> dict:
         for name, scene in scenes.items():
             fn, args = case_function(case, scene, jit)
             runs[case, name] = (fn.lower(*args).compile(), args)
-    for fn, args in runs.values():
-        jax.block_until_ready(fn(*args))  # warm-up
-    times = {k: [] for k in runs}
-    for _ in range(repeats):
-        for k, (fn, args) in runs.items():
-            t = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            times[k].append(time.perf_counter() - t)
+    times = _round_robin(runs, repeats)
     return dict(case="footprints", size=size, repeats=repeats,
                 median_s={f"{c}_{n}": statistics.median(v) for (c, n), v in times.items()},
                 ratio_median={c: statistics.median(
