@@ -21,23 +21,6 @@ if "PYTEST_XDIST_WORKER" not in os.environ:
 
 import diffhall as dh  # noqa: E402
 
-# The files xdist runs longest, longest first: it hands out whole files (--dist
-# loadfile) in collection order, so starting them first keeps both workers busy to the
-# end instead of leaving one running a long file alone. Other files follow in their
-# usual order. The order of tests within a file is unchanged.
-LONGEST_FILES = (
-    "test_fitting.py", "test_degenerate.py", "test_loss_and_grad.py", "test_notebooks.py",
-    "test_sharding.py", "test_derivatives.py", "test_benchmarks.py", "test_camera_fit.py",
-    "test_fit_textures.py", "test_cli_fit.py", "test_skipped_nodes.py", "test_tiles.py",
-    "test_gradients.py", "test_cache.py", "test_properties.py", "test_scene_textures.py",
-    "test_footprints.py", "test_compiler.py",
-)
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(LONGEST_FILES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
-
 
 def pytest_unconfigure(config):
     if not hasattr(config, "workerinput") and not os.environ.get("DIFFHALL_TEST_CACHE_DIR"):
