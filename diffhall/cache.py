@@ -152,7 +152,8 @@ def _usable(path: Path) -> OSError | None:
         fd, tmp = tempfile.mkstemp(prefix=".probe-", dir=path)
         os.close(fd)
         os.unlink(tmp)
-        next(iter(os.scandir(path)), None)
+        with os.scandir(path) as entries:  # closed here: an open iterator warns when collected
+            next(entries, None)
     except OSError as err:
         return err
     return None
