@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import cache
+from .textures import default_u_axis as plane_u_axis
 from .values import check_value
 
 cache.enable()  # before the first array of a scene is made (docs/cache.md)
@@ -365,14 +366,6 @@ def _colour(value: Any, C: int, what: str) -> np.ndarray:
     return arr
 
 
-def default_u_axis(normal: Sequence[float]) -> np.ndarray:
-    """A plane's u direction where none is given: the world x axis, or the world z axis
-    where the normal is (nearly) along x (docs/scene_file.md)."""
-    n = np.asarray(normal, dtype=float)
-    n = n / np.linalg.norm(n)
-    return np.array([0.0, 0.0, 1.0]) if abs(n[0]) > 1.0 - 1e-3 else np.array([1.0, 0.0, 0.0])
-
-
 def _texture(spec: dict[str, Any], C: int, what: str) -> Texture:
     """A :class:`Texture` from ``{"image": path or texels (h, w[, K]), "size": (su, sv)}``:
     a path is read by :func:`diffhall.textures.read_texture`."""
@@ -511,7 +504,7 @@ def make_scene(
             pl_p.append(obj["point"])
             pl_n.append(obj["normal"])
             pl_u.append(obj.get("u_axis") if obj.get("u_axis") is not None
-                        else default_u_axis(obj["normal"]))
+                        else plane_u_axis(obj["normal"]))
             pl_m.append(mat_index(obj, i))
         else:
             raise SceneError(f"objects.{i}.type: unknown object type {obj['type']!r}")

@@ -29,12 +29,8 @@ from .scene import (
     make_camera,
     make_scene,
 )
+from .textures import u_axis_is_valid
 from .values import Rule, describe
-
-
-def u_axis_is_valid(normal: Any, u_axis: Any) -> bool:
-    """Whether ``u_axis`` has a part along the plane of ``normal`` (sine above 1e-6)."""
-    return bool(np.any(u_axis)) and _sine(normal, u_axis) > 1e-6
 
 ETA_NAMES: dict[str, float] = {
     "vacuum": 1.0,
