@@ -140,6 +140,27 @@ FOOTPRINT_COS_FLOOR = 1e-3
 the footprint stays finite (at most ~32 cone widths)."""
 
 
+FOOTPRINT_THICKNESS = 1e-2
+"""The checker's box extends this fraction of the cone's width along the surface
+normal too: a plane lying on a cell boundary reads the mean of the two cells (as the
+point sample cannot), and the box's extents stay smooth functions of N and V."""
+
+
+def footprint_extents(width: Array, N: Vec3, V: Vec3) -> Vec3:
+    """The extents along x, y and z of the footprint ellipse (the cone of ``width``
+    meeting the surface of normal N, seen along -V): along axis e, width |e - (V·e /
+    N·V) N|, the ellipse's bounding box. The checker's box filter spans it, so that a
+    floor seen at a grazing angle is averaged along the view, where the ellipse is
+    long, and not across it (N·V floored as for the footprint)."""
+    cos_v = jnp.maximum(dot(N, V), FOOTPRINT_COS_FLOOR)
+    thickness = FOOTPRINT_THICKNESS**2
+
+    def extent(n, v):
+        return width * jnp.sqrt((1.0 - n * n) + (n - v / cos_v) ** 2 + thickness)
+
+    return Vec3(extent(N.x, V.x), extent(N.y, V.y), extent(N.z, V.z))
+
+
 def cone_width(cone: tuple[Array, Array], t: Array) -> Array:
     """The width across the ray of a cone (width at the origin, spread) after t."""
     w = cone[0] + cone[1] * t
@@ -259,8 +280,8 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
         point_sampled = colour_where(parity, F_dr_b, F_dr)
         box = any_object(h.index, mats.checker_box)
         if box is not None:
-            weight = textures.checker_weight(h.P, jnp.where(size > 0, size, 1.0), footprint,
-                                             filtered=True)
+            weight = textures.checker_weight(h.P, jnp.where(size > 0, size, 1.0),
+                                             footprint_extents(width, N, V), filtered=True)
             filtered = tuple(a + (b - a) * weight for a, b in zip(F_dr, F_dr_b))
             F_dr = colour_where(box, filtered, point_sampled)
         else:

@@ -84,18 +84,22 @@ def _triangle(y: Array, p: Array) -> Array:
     return p - jnp.abs(y - period * jnp.floor(y / period) - p)
 
 
-def checker_weight(P: Vec3, size: Array, w: Array, filtered: bool) -> Array:
+def checker_weight(P: Vec3, size: Array, w: Array | Vec3, filtered: bool) -> Array:
     """The weight in [0, 1] of the checker's second colour ``colors[1]`` at P.
 
     ``filtered=False``: the point sample, 1 where (floor(Px/size) + floor(Py/size) +
     floor(Pz/size)) mod 2 == 1, else 0, with no derivative. ``filtered=True``: its
-    mean over the cube of side w centred at P, (1 - sx sy sz) / 2 with each factor
-    :func:`square_wave_box` (where w is below a millionth of a cell, the point sample).
+    mean over the box centred at P of sides w (a ``Vec3`` of the sides along x, y and
+    z, or one side for a cube), (1 - sx sy sz) / 2 with each factor
+    :func:`square_wave_box` (where a side is below a millionth of a cell, the point
+    sample along it).
     """
     if filtered:
-        sx = square_wave_box(P.x, size, w)
-        sy = square_wave_box(P.y, size, w)
-        sz = square_wave_box(P.z, size, w)
+        if not isinstance(w, Vec3):
+            w = Vec3(w, w, w)
+        sx = square_wave_box(P.x, size, w.x)
+        sy = square_wave_box(P.y, size, w.y)
+        sz = square_wave_box(P.z, size, w.z)
         return 0.5 * (1.0 - sx * sy * sz)
     P = jax.lax.stop_gradient(P)
     size = jax.lax.stop_gradient(jnp.where(size > 0, size, 1.0))

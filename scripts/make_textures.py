@@ -6,8 +6,8 @@
   grain, every term periodic over the image, so it tiles without a seam.
 - ``sky.npy``: a 128 x 64 equirectangular environment (linear float32, +y up, the
   centre column seen looking along -z): white at the horizon to blue at the zenith,
-  grey below, a bright sun, and a coloured vertical stripe every 30 degrees of
-  longitude near the horizon, so that what glass refracts can be told apart.
+  grey below, a broad glow around the sun, and along the horizon a band whose hue turns once around
+  it, so that what glass refracts can be told apart.
 """
 
 from __future__ import annotations
@@ -51,18 +51,18 @@ def sky(width: int = 128, height: int = 64) -> np.ndarray:
     image = np.where(lat[..., None] >= 0, horizon + (zenith - horizon) * up,
                      horizon + (ground - horizon) * down)
 
-    # a stripe every 30 degrees, hue by stripe, fading away from the horizon
-    step = np.deg2rad(30.0)
-    index = np.round(lon / step)
-    offset = lon - index * step
-    stripe = np.exp(-(offset / np.deg2rad(6.0)) ** 2) * np.exp(-(lat / np.deg2rad(20.0)) ** 2)
-    hue = (index % 12) / 12.0
-    colour = 0.5 + 0.5 * np.cos(TAU * (hue[..., None] + np.array([0.0, 1 / 3, 2 / 3])))
-    image = image + (colour - image) * stripe[..., None]
+    # a band of colour along the horizon whose hue turns once around it, fading away
+    # from the horizon: every direction's colour is its own, so what the glass
+    # refracts changes one way as eta does (a pattern that repeats around the horizon
+    # would match a shifted copy of itself at another eta)
+    hue = (lon / TAU) % 1.0
+    band = 0.8 * np.exp(-(lat / np.deg2rad(25.0)) ** 2)
+    colour = 0.5 + 0.45 * np.cos(TAU * (hue[..., None] + np.array([0.0, 1 / 3, 2 / 3])))
+    image = image + (colour - image) * band[..., None]
 
     sun_dir = np.array([np.cos(0.6) * np.sin(0.7), np.sin(0.6), -np.cos(0.6) * np.cos(0.7)])
     angle = np.arccos(np.clip(d @ sun_dir, -1.0, 1.0))
-    sun = 30.0 * np.exp(-(angle / 0.07) ** 2)
+    sun = 1.5 * np.exp(-(angle / 0.25) ** 2)
     return image + sun[..., None] * np.array([1.0, 0.95, 0.85])
 
 

@@ -29,24 +29,18 @@ def small(name: str, width: int = 32, height: int = 24) -> dh.Scene:
 
 
 # (scene, starts as factors of the true (eta, k_st)): up to 10 % off in eta, 25 % in k_st
-# (k_st at most 1). The loss has other minima where the pattern seen through the glass
-# matches a shifted copy of itself: on the wood floor from 10 % below (LM stops at
-# eta = 1.472) and in front of the sky from 10 % above (at 1.743); those starts are
-# not here.
-STARTS = {
-    "glass_on_checker.toml": [(0.9, 0.75), (1.1, 1.16), (0.9, 1.16), (1.1, 0.75)],
-    "textured_floor.toml": [(1.1, 1.16), (1.1, 0.75)],
-    "environment.toml": [(0.9, 0.75), (0.92, 0.8), (1.08, 1.15)],
-}
+# (k_st at most 1), both sides
+STARTS = [(0.9, 0.75), (1.1, 1.16), (0.9, 1.16), (1.1, 0.75)]
+SCENE_NAMES = ["glass_on_checker.toml", "textured_floor.toml", "environment.toml"]
 
 
-@pytest.mark.parametrize("name", list(STARTS))
+@pytest.mark.parametrize("name", SCENE_NAMES)
 def test_levenberg_marquardt_recovers_eta_and_k_st(name):
     truth = small(name)
     for path, value in TRUE.items():
         truth = truth.set(path, value)
     target = dh.render(truth)
-    for f_eta, f_k in STARTS[name]:
+    for f_eta, f_k in STARTS:
         start = truth.set(FREE[0], 1.52 * f_eta).set(FREE[1], 0.85 * f_k)
         result = fitting.fit(start, target, FREE, progress=False)
         assert result.converged, (name, f_eta, f_k, result.message)

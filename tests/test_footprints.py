@@ -24,11 +24,12 @@ ETA = "materials.glass.eta"
 
 
 def resting(*, filtered: bool = True, spp: int = 1, width: int = 32, height: int = 24,
-            cell: float | None = None):
+            cell: float | None = None, camera: int = 0):
     """The resting-sphere scene at a small size, seen from its first camera (the floor
-    to the horizon), its checker filtered or point-sampled, of cell size ``cell``."""
+    to the horizon) or its second (from above), its checker filtered or point-sampled,
+    of cell size ``cell``."""
     scene = dh.load_scene(SCENE)
-    c = scene.cameras[0]
+    c = scene.cameras[camera]
     camera = dh.make_camera(np.asarray(c.eye), np.asarray(c.look_at), float(c.fov), width,
                             height, up=np.asarray(c.up))
     m = scene.materials
@@ -56,7 +57,7 @@ def test_the_filtered_render_at_one_sample_is_close_to_many_samples(render_jit):
 
 
 def _loss_curve(filtered: bool, etas: np.ndarray) -> np.ndarray:
-    scene = resting(filtered=filtered)
+    scene = resting(filtered=filtered, camera=1)
     target = dh.render(scene)  # eta = 1.52
 
     @jax.jit
@@ -67,17 +68,20 @@ def _loss_curve(filtered: bool, etas: np.ndarray) -> np.ndarray:
 
 
 def test_the_loss_is_continuous_in_eta():
+    # seen from above, the glass shows the floor, not the horizon (from the first
+    # camera the filtered loss has no step left either, but its steepest slope, at
+    # eta = 1.3, moves it by 1e-4 a sample: that is not a jump)
     etas = np.linspace(1.3, 1.6, 200)
     jumps = {f: np.abs(np.diff(_loss_curve(f, etas))) for f in (True, False)}
-    # a checker edge crossing a pixel, point-sampled, moves the loss by ~1e-4 here: with
-    # the filter most of those steps are gone; what still steps are the edges no
-    # texture filter smooths (the horizon seen through the top of the sphere)
+    # a checker edge crossing a pixel, point-sampled, moves the loss by up to ~3e-4
+    # here: with the filter those steps are gone; what still steps is the sphere's
+    # shadow seen through the glass, an edge that no texture filter smooths
     big = {f: int(np.sum(j > 1e-4)) for f, j in jumps.items()}
     assert big[True] * 10 <= big[False], big
     p90 = {f: np.percentile(j, 90) for f, j in jumps.items()}
-    assert p90[True] * 5 <= p90[False], p90
+    assert p90[True] * 10 <= p90[False], p90
     largest = {f: np.max(j) for f, j in jumps.items()}
-    assert largest[True] * 5 <= largest[False], largest
+    assert largest[True] * 10 <= largest[False], largest
 
 
 def test_eta_derivatives_of_the_filtered_image_equal_central_differences():
@@ -121,3 +125,41 @@ def test_cones_widen_with_distance_and_with_a_convex_mirror():
     # entering glass through a convex surface converges: (1/1.5 - 1) w / r
     np.testing.assert_allclose(transmitted, (1 / 1.5 - 1) * np.array([0.1, 0.05, 0.0]),
                                rtol=1e-5, atol=1e-9)
+
+
+def test_the_checker_box_spans_the_footprint_ellipse():
+    from diffhall import shading
+    from diffhall.vec import Vec3
+
+    width = jnp.asarray([0.1, 0.1])
+    up = Vec3(jnp.zeros(2), jnp.ones(2), jnp.zeros(2))
+    # seen straight down: width across x and z, 1 % of it along the normal
+    ext = shading.footprint_extents(width, up, up)
+    thick = lambda side: np.hypot(side, 1e-3)  # 1 % of the width, in quadrature
+    np.testing.assert_allclose([ext.x, ext.y, ext.z],
+                               [[thick(0.1)] * 2, [1e-3] * 2, [thick(0.1)] * 2], rtol=1e-6)
+    # seen along -z at 60 degrees from the normal: the ellipse is width / cos long in z
+    c, s = np.cos(np.pi / 3), np.sin(np.pi / 3)
+    V = Vec3(jnp.zeros(2), jnp.full(2, c), jnp.full(2, s))
+    ext = shading.footprint_extents(width, up, V)
+    np.testing.assert_allclose([ext.x, ext.y, ext.z],
+                               [[thick(0.1)] * 2, [1e-3] * 2, [thick(0.2)] * 2], rtol=1e-5)
+    # a tilted surface: the extents are the bounding box of the projected disc
+    rng = np.random.default_rng(3)
+    N = rng.normal(size=3)
+    N /= np.linalg.norm(N)
+    V = N + 0.6 * rng.normal(size=3)
+    V /= np.linalg.norm(V)
+    d = -V
+    # the disc of radius width / 2 across the ray, projected along d onto the plane
+    angles = np.linspace(0, 2 * np.pi, 4001)
+    a = np.cross(d, N)
+    a /= np.linalg.norm(a)
+    b = np.cross(d, a)
+    disc = 0.05 * (np.cos(angles)[:, None] * a + np.sin(angles)[:, None] * b)
+    on_plane = disc - np.outer(disc @ N / (d @ N), d)
+    box = on_plane.max(axis=0) - on_plane.min(axis=0)
+    ext = shading.footprint_extents(jnp.asarray(0.1), Vec3(*map(jnp.asarray, N)),
+                                    Vec3(*map(jnp.asarray, V)))
+    got = np.array([ext.x, ext.y, ext.z])
+    np.testing.assert_allclose(got, np.sqrt(box**2 + 1e-3**2), rtol=1e-4)
