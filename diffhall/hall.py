@@ -13,7 +13,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from .safe import dot, fresnel_reflectance, safe_normalize, safe_pow
+from .safe import dot, fresnel_reflectance, safe_div, safe_normalize, safe_pow, safe_sqrt
 
 
 def ambient(k_dr: Array, I_a: Array, F_dr: Array) -> Array:
@@ -86,3 +86,25 @@ def specular_transmission_from_surfaces(
 def dielectric_reflectance(N: Array, V: Array, eta_near: Array, eta_far: Array) -> Array:
     """R, the unpolarised Fresnel reflectance from eta_near into eta_far at angle (V, N)."""
     return fresnel_reflectance(dot(N, V), eta_near, eta_far)
+
+
+HALL_R0_MAX = 1.0 - 1e-6
+"""R0 is held below 1 in Hall's approximation: n̄ = (1 + √R0) / (1 − √R0) and its
+division by 1 − R0 stay finite."""
+
+
+def hall_reflectance(F0: Array, R0: Array, N: Array, V: Array, eta_near: Array,
+                     eta_far: Array) -> Array:
+    """Fr, Hall and Greenberg's approximation of the Fresnel reflectance from F0, the
+    reflectance at normal incidence (F_sr, per channel), and R0 = mean(F0):
+    clamp(F0 + (1 - F0) (F̄(θ) - R0) / (1 - R0), 0, 1), F̄ the dielectric reflectance
+    for the relative index n̄ = (1 + √R0) / (1 - √R0) at the angle between V and N;
+    1 under total internal reflection from eta_near into eta_far."""
+    cos_i = jnp.clip(dot(N, V), 0.0, 1.0)
+    R0 = jnp.clip(R0, 0.0, HALL_R0_MAX)
+    root = safe_sqrt(R0)
+    n_bar = (1.0 + root) / (1.0 - root)
+    F_bar = fresnel_reflectance(cos_i, jnp.ones_like(n_bar), n_bar)
+    Fr = jnp.clip(F0 + (1.0 - F0) * (F_bar - R0) / (1.0 - R0), 0.0, 1.0)
+    sin_t2 = safe_div(eta_near, eta_far) ** 2 * (1.0 - cos_i**2)
+    return jnp.where(sin_t2 >= 1.0, 1.0, Fr)

@@ -100,6 +100,8 @@ class Materials(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)  # material names, in order
     checker: tuple[bool, ...] = eqx.field(static=True)  # F_dr is a checker
     dielectric: tuple[bool, ...] = eqx.field(static=True)  # fresnel = "dielectric"
+    # fresnel = "hall": Hall and Greenberg's approximation, F_sr the normal-incidence colour
+    hall: tuple[bool, ...] = eqx.field(static=True, default=())
     # the checker is box-filtered over the ray's footprint (filter = "box")
     checker_box: tuple[bool, ...] = eqx.field(static=True, default=())
     # per material, the index in Scene.textures of its F_dr, F_sr and F_st image (-1: none)
@@ -111,6 +113,12 @@ class Materials(eqx.Module):
         """The index in ``Scene.textures`` of material m's image for ``field``, or -1."""
         images = getattr(self, f"{field}_image", ())
         return images[m] if m < len(images) else -1
+
+    def fresnel(self, m: int) -> str:
+        """Material m's Fresnel mode: "constant", "dielectric" or "hall"."""
+        if self.dielectric[m]:
+            return "dielectric"
+        return "hall" if m < len(self.hall) and self.hall[m] else "constant"
 
     def index(self, name: str) -> int:
         try:
@@ -426,7 +434,7 @@ def make_scene(
     ``materials`` maps a name to docs/scene_file.md fields (every one optional; ``F_dr`` may be
     ``{"checker": {"colors": [a, b], "size": s, "filter": "box" or "none"}}``; ``F_dr``,
     ``F_sr`` and ``F_st`` may be ``{"image": PATH or texels (h, w, C), "size": (su, sv)}``;
-    ``fresnel`` is ``"constant"`` or ``"dielectric"``). ``objects`` are dicts with
+    ``fresnel`` is ``"constant"``, ``"dielectric"`` or ``"hall"``). ``objects`` are dicts with
     ``type`` ``"sphere"`` (``center``, ``radius``) or ``"plane"`` (``point``, ``normal``,
     optional ``u_axis``) and ``material``. ``lights`` are dicts with ``position``
     (x, y, z, w) and ``color``. Colours may be scalars, broadcast to ``n_channels``;
@@ -438,7 +446,7 @@ def make_scene(
         cameras = (cameras,)
     names = tuple(materials)
     cols: dict[str, list] = {f: [] for f in MATERIAL_FIELDS}
-    checker_size, checker, checker_box, dielectric = [], [], [], []
+    checker_size, checker, checker_box, dielectric, hall = [], [], [], [], []
     textures: list[Texture] = []
     images: dict[str, list[int]] = {f: [] for f in IMAGE_FIELDS}
 
@@ -480,9 +488,10 @@ def make_scene(
             cols[f].append(colour_or_image(spec[f], f, name))
         cols["T"].append(_colour(spec["T"], C, f"materials.{name}.T"))
         mode = spec.get("fresnel", "constant")
-        if mode not in ("constant", "dielectric"):
+        if mode not in ("constant", "dielectric", "hall"):
             raise SceneError(f"materials.{name}.fresnel: unknown mode {mode!r}")
         dielectric.append(mode == "dielectric")
+        hall.append(mode == "hall")
 
     def mat_index(obj, i):
         try:
@@ -532,6 +541,7 @@ def make_scene(
             names=names,
             checker=tuple(checker),
             dielectric=tuple(dielectric),
+            hall=tuple(hall),
             checker_box=tuple(checker_box),
             **{f"{f}_image": tuple(images[f]) for f in IMAGE_FIELDS},
         ),

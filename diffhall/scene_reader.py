@@ -43,7 +43,7 @@ ETA_NAMES: dict[str, float] = {
 }
 """Named refractive indices that ``eta`` may be given as (docs/scene_file.md)."""
 
-FRESNEL_MODES = ("constant", "dielectric")
+FRESNEL_MODES = ("constant", "dielectric", "hall")
 OBJECT_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal", "u_axis")}
 REQUIRED_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal")}
 
@@ -460,7 +460,8 @@ class _Reader:
                 mode = spec["fresnel"]
                 if mode not in FRESNEL_MODES:
                     raise self.error((*path, "fresnel"), f"unknown fresnel mode "
-                                     f"{_describe(mode)} (expected 'constant' or 'dielectric')")
+                                     f"{_describe(mode)} (expected 'constant', 'dielectric' or "
+                                     f"'hall')")
                 mat["fresnel"] = mode
             out[name] = mat
         return out

@@ -180,7 +180,7 @@ def _write_toml(scene: Scene, files: dict[Any, str]) -> str:
         for f in MATERIAL_COLOURS[1:]:
             out.append(image(f) if f in IMAGE_FIELDS and m.image(f, i) >= 0
                        else f"{f} = {_floats(getattr(m, f)[i])}")
-        out += [f"fresnel = \"{'dielectric' if m.dielectric[i] else 'constant'}\"", ""]
+        out += [f"fresnel = \"{m.fresnel(i)}\"", ""]
     for kind, k in scene.objects:
         out += ["[[objects]]", f'type = "{kind}"']
         if kind == "sphere":

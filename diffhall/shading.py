@@ -90,6 +90,7 @@ class ObjectMaterials:
     T: tuple
     checker: list[bool]
     dielectric: list[bool]
+    hall: list[bool]  # fresnel = "hall"
     checker_box: list[bool]  # the checker is box-filtered over the footprint
     images: dict[str, list[int]]  # per image field, each object's texture (-1: none)
     curvature: Array  # each object's curvature seen from outside (1/radius, planes 0)
@@ -119,6 +120,7 @@ def object_materials(scene: Scene) -> ObjectMaterials:
         F_sr=as_colour(F_sr), F_st=as_colour(F_st),
         T=as_colour(per_object(m.T)),
         checker=[m.checker[i] for i in which], dielectric=[m.dielectric[i] for i in which],
+        hall=[m.fresnel(i) == "hall" for i in which],
         checker_box=[m.checker[i] and m.checker_box[i] for i in which], images=images,
         curvature=curvature,
     )
@@ -223,8 +225,8 @@ class Surface:
     n: Array
     n_t: Array
     F_dr: tuple  # the checker resolved
-    F_sr: tuple  # times R in the dielectric mode
-    F_st: tuple  # times 1 - R in the dielectric mode
+    F_sr: tuple  # times R in the dielectric mode; Fr in the hall mode
+    F_st: tuple  # times 1 - R in the dielectric mode, 1 - Fr in the hall mode
     eta_near: Array  # index on V's side
     eta_far: Array  # index on the other side
     T_near: tuple  # transmittance on V's side
@@ -299,6 +301,13 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
         R = hall.dielectric_reflectance(N, V, eta_near, eta_far)
         F_sr = colour_where(dielectric, tuple(F * R for F in F_sr), F_sr)
         F_st = colour_where(dielectric, tuple(F * (1.0 - R) for F in F_st), F_st)
+    hall_mode = any_object(h.index, mats.hall)
+    if hall_mode is not None:
+        # F_sr is F0, the colour at normal incidence; R0 its mean over the channels
+        R0 = sum(F_sr) / len(F_sr)
+        Fr = tuple(hall.hall_reflectance(F0, R0, N, V, eta_near, eta_far) for F0 in F_sr)
+        F_st = colour_where(hall_mode, tuple(F * (1.0 - R) for F, R in zip(F_st, Fr)), F_st)
+        F_sr = colour_where(hall_mode, Fr, F_sr)
     fields = fusion_barrier(dict(
         t=h.t, P=h.P, N=N, V=V, k_dr=at(mats.k_dr, "k_dr"), k_sr=at(mats.k_sr, "k_sr"),
         k_st=at(mats.k_st, "k_st"), n=at(mats.n, "n"), n_t=at(mats.n_t, "n_t"), F_dr=F_dr,
