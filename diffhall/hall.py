@@ -108,3 +108,31 @@ def hall_reflectance(F0: Array, R0: Array, N: Array, V: Array, eta_near: Array,
     Fr = jnp.clip(F0 + (1.0 - F0) * (F_bar - R0) / (1.0 - R0), 0.0, 1.0)
     sin_t2 = safe_div(eta_near, eta_far) ** 2 * (1.0 - cos_i**2)
     return jnp.where(sin_t2 >= 1.0, 1.0, Fr)
+
+
+def conductor_reflectance(N: Array, V: Array, eta_near: Array, eta: Array, kappa: Array
+                          ) -> Array:
+    """R, the unpolarised Fresnel reflectance from a medium of index eta_near into a
+    conductor of complex index eta + i kappa, at the angle between V and N.
+
+    With n + iκ relative to eta_near, a² + b² = sqrt((n² − κ² − sin²θ)² + 4 n² κ²) and
+    a = sqrt((a² + b² + n² − κ² − sin²θ) / 2):
+    R_s = (a² + b² + cos²θ − 2 a cosθ) / (a² + b² + cos²θ + 2 a cosθ),
+    R_p = R_s (cos²θ (a² + b²) + sin⁴θ − 2 a cosθ sin²θ)
+              / (cos²θ (a² + b²) + sin⁴θ + 2 a cosθ sin²θ),  R = (R_s + R_p) / 2.
+    """
+    cos_i = jnp.clip(dot(N, V), 0.0, 1.0)
+    n = safe_div(eta, eta_near)
+    k = safe_div(kappa, eta_near)
+    sin2 = 1.0 - cos_i**2
+    t0 = n**2 - k**2 - sin2
+    a2b2 = safe_sqrt(t0**2 + 4.0 * n**2 * k**2)
+    a = safe_sqrt(0.5 * (a2b2 + t0))
+    t1 = a2b2 + cos_i**2
+    t2 = 2.0 * a * cos_i
+    Rs = safe_div(t1 - t2, t1 + t2)
+    t3 = cos_i**2 * a2b2 + sin2**2
+    t4 = t2 * sin2
+    Rp = Rs * safe_div(t3 - t4, t3 + t4)
+    # at grazing both fractions are 0/0 in the limit 1: R -> 1
+    return jnp.where(cos_i > 0.0, 0.5 * (Rs + Rp), 1.0)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import equinox as eqx
@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import cache
+from .metals import METALS
 from .textures import default_u_axis as plane_u_axis
 from .values import check_value
 
@@ -97,11 +98,16 @@ class Materials(eqx.Module):
     F_sr: Float[Array, "M C"]  # specular reflection Fresnel colour
     F_st: Float[Array, "M C"]  # specular transmission Fresnel colour
     T: Float[Array, "M C"]  # interior transmittance per unit length
+    # fresnel = "conductor": eta per channel, the real part n of the metal's index n + iκ
+    eta_channels: Float[Array, "M C"]
+    kappa: Float[Array, "M C"]  # fresnel = "conductor": the extinction κ per channel
     names: tuple[str, ...] = eqx.field(static=True)  # material names, in order
     checker: tuple[bool, ...] = eqx.field(static=True)  # F_dr is a checker
     dielectric: tuple[bool, ...] = eqx.field(static=True)  # fresnel = "dielectric"
     # fresnel = "hall": Hall and Greenberg's approximation, F_sr the normal-incidence colour
     hall: tuple[bool, ...] = eqx.field(static=True, default=())
+    # fresnel = "conductor": a metal, of complex index eta_channels + i kappa
+    conductor: tuple[bool, ...] = eqx.field(static=True, default=())
     # the checker is box-filtered over the ray's footprint (filter = "box")
     checker_box: tuple[bool, ...] = eqx.field(static=True, default=())
     # per material, the index in Scene.textures of its F_dr, F_sr and F_st image (-1: none)
@@ -115,9 +121,11 @@ class Materials(eqx.Module):
         return images[m] if m < len(images) else -1
 
     def fresnel(self, m: int) -> str:
-        """Material m's Fresnel mode: "constant", "dielectric" or "hall"."""
+        """Material m's Fresnel mode: "constant", "dielectric", "hall" or "conductor"."""
         if self.dielectric[m]:
             return "dielectric"
+        if m < len(self.conductor) and self.conductor[m]:
+            return "conductor"
         return "hall" if m < len(self.hall) and self.hall[m] else "constant"
 
     def index(self, name: str) -> int:
@@ -160,6 +168,43 @@ IMAGE_FIELDS = ("F_dr", "F_sr", "F_st")
 """The material colours that may be image textures."""
 CHECKER_FILTERS = ("box", "none")
 """A checker's ``filter``: box-filtered over the ray's footprint, or point-sampled."""
+FRESNEL_MODES = ("constant", "dielectric", "hall", "conductor")
+"""A material's ``fresnel`` modes (docs/model.md)."""
+
+
+def conductor_index(spec: Mapping[str, Any], C: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(eta, kappa) per channel of a material of ``fresnel = "conductor"`` (for other
+    modes: eta's value in every channel, kappa 0): ``eta`` a colour or a named metal
+    (:data:`diffhall.metals.METALS`, which sets kappa too), ``kappa`` a colour."""
+    eta = spec.get("eta", 1.0)
+    if spec.get("fresnel") != "conductor":
+        if "kappa" in spec:
+            raise SceneError(f"materials.{name}.kappa: only a conductor "
+                             "(fresnel = \"conductor\") has kappa")
+        value = float(eta) if not isinstance(eta, str) else 1.0
+        return np.full(C, value), np.zeros(C)
+    if float(spec.get("k_st", 0.0)) != 0.0:
+        raise SceneError(f"materials.{name}.k_st: a conductor transmits nothing: "
+                         f"expected 0, got {spec['k_st']}")
+    if isinstance(eta, str):
+        if eta not in METALS:
+            raise SceneError(f"materials.{name}.eta: unknown metal {eta!r} (known: "
+                             f"{', '.join(METALS)})")
+        if C != 3:
+            raise SceneError(f"materials.{name}.eta: the named metals are known at three "
+                             f"channels (R, G, B), the scene has {C}")
+        if "kappa" in spec:
+            raise SceneError(f"materials.{name}.kappa: the metal {eta!r} sets it")
+        n, k = METALS[eta]
+        return np.asarray(n, dtype=float), np.asarray(k, dtype=float)
+    n = _colour(eta, C, f"materials.{name}.eta")
+    k = _colour(spec.get("kappa", 0.0), C, f"materials.{name}.kappa")
+    if np.any(n <= 0) or np.any(k < 0):
+        raise SceneError(f"materials.{name}: a conductor needs eta > 0 and kappa >= 0, got "
+                         f"eta {n.tolist()}, kappa {k.tolist()}")
+    return n, k
+
+
 MATERIAL_DEFAULTS: dict[str, Any] = dict(
     k_dr=0.0, k_sr=0.0, k_st=0.0, n=1.0, n_t=1.0, eta=1.0, F_dr=1.0, F_sr=1.0, F_st=1.0, T=1.0
 )
@@ -260,8 +305,10 @@ class Scene(eqx.Module):
     def paths(self) -> list[str]:
         """Every parameter path this scene has, in a stable order."""
         out = []
-        for name in self.materials.names:
+        for m, name in enumerate(self.materials.names):
             out += [f"materials.{name}.{f}" for f in MATERIAL_FIELDS]
+            if self.materials.fresnel(m) == "conductor":
+                out.append(f"materials.{name}.kappa")
         for i in range(self.lights.color.shape[0]):
             out += [f"lights.{i}.color", f"lights.{i}.position"]
         out += ["ambient.color", "medium.eta", "medium.T", "background"]
@@ -318,6 +365,14 @@ def _locate(scene: Scene, path: str):
     head = parts[0]
     if head == "materials" and len(parts) == 3:
         name, field = parts[1], parts[2]
+        if field == "kappa" or (field == "eta" and scene.materials.fresnel(
+                scene.materials.index(name)) == "conductor"):
+            m = scene.materials.index(name)
+            if scene.materials.fresnel(m) != "conductor":
+                raise SceneError(f"{path}: only a conductor (fresnel = \"conductor\") has "
+                                 "kappa")
+            leaf = "eta_channels" if field == "eta" else "kappa"
+            return (lambda s, leaf=leaf: getattr(s.materials, leaf)), (m,)
         if field not in MATERIAL_FIELDS:
             raise SceneError(f"{path}: unknown material field {field!r} "
                              f"(known: {', '.join(MATERIAL_FIELDS)})")
@@ -447,6 +502,7 @@ def make_scene(
     names = tuple(materials)
     cols: dict[str, list] = {f: [] for f in MATERIAL_FIELDS}
     checker_size, checker, checker_box, dielectric, hall = [], [], [], [], []
+    conductor, eta_channels, kappa = [], [], []
     textures: list[Texture] = []
     images: dict[str, list[int]] = {f: [] for f in IMAGE_FIELDS}
 
@@ -465,6 +521,9 @@ def make_scene(
     for name in names:
         spec = {**MATERIAL_DEFAULTS, **materials[name]}
         for f in MATERIAL_SCALARS:
+            if f == "eta" and spec.get("fresnel") == "conductor":
+                cols[f].append(1.0)  # unused: a conductor transmits nothing
+                continue
             cols[f].append(float(spec[f]))
         f_dr = spec["F_dr"]
         if isinstance(f_dr, dict) and "checker" in f_dr:
@@ -488,10 +547,14 @@ def make_scene(
             cols[f].append(colour_or_image(spec[f], f, name))
         cols["T"].append(_colour(spec["T"], C, f"materials.{name}.T"))
         mode = spec.get("fresnel", "constant")
-        if mode not in ("constant", "dielectric", "hall"):
+        if mode not in FRESNEL_MODES:
             raise SceneError(f"materials.{name}.fresnel: unknown mode {mode!r}")
         dielectric.append(mode == "dielectric")
         hall.append(mode == "hall")
+        conductor.append(mode == "conductor")
+        n_c, k_c = conductor_index(spec, C, name)
+        eta_channels.append(n_c)
+        kappa.append(k_c)
 
     def mat_index(obj, i):
         try:
@@ -542,6 +605,9 @@ def make_scene(
             checker=tuple(checker),
             dielectric=tuple(dielectric),
             hall=tuple(hall),
+            conductor=tuple(conductor),
+            eta_channels=_array(np.asarray(eta_channels, dtype=float).reshape(M, C)),
+            kappa=_array(np.asarray(kappa, dtype=float).reshape(M, C)),
             checker_box=tuple(checker_box),
             **{f"{f}_image": tuple(images[f]) for f in IMAGE_FIELDS},
         ),

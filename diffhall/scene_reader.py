@@ -23,6 +23,7 @@ import numpy as np
 from . import values
 from .scene import (
     CHECKER_FILTERS,
+    FRESNEL_MODES,
     MATERIAL_FIELDS,
     Scene,
     SceneError,
@@ -43,7 +44,6 @@ ETA_NAMES: dict[str, float] = {
 }
 """Named refractive indices that ``eta`` may be given as (docs/scene_file.md)."""
 
-FRESNEL_MODES = ("constant", "dielectric", "hall")
 OBJECT_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal", "u_axis")}
 REQUIRED_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal")}
 
@@ -438,7 +438,7 @@ class _Reader:
         for name, spec in value.items():
             path: Path_ = ("materials", name)
             self.name(name, path, "a material name")
-            spec = self.table(spec, path, (*MATERIAL_FIELDS, "fresnel"))
+            spec = self.table(spec, path, (*MATERIAL_FIELDS, "fresnel", "kappa"))
             mat: dict[str, Any] = {}
             for f in ("k_dr", "k_sr", "k_st"):
                 if f in spec:
@@ -446,8 +446,14 @@ class _Reader:
             for f in ("n", "n_t"):
                 if f in spec:
                     mat[f] = self.number(spec[f], (*path, f), values.EXPONENT)
-            if "eta" in spec:
+            if "eta" in spec and spec.get("fresnel") == "conductor":
+                value = spec["eta"]
+                mat["eta"] = value if isinstance(value, str) else self.colour(value,
+                                                                              (*path, "eta"))
+            elif "eta" in spec:
                 mat["eta"] = self.eta(spec["eta"], (*path, "eta"))
+            if "kappa" in spec:
+                mat["kappa"] = self.colour(spec["kappa"], (*path, "kappa"))
             if "F_dr" in spec:
                 mat["F_dr"] = self.f_dr(spec["F_dr"], (*path, "F_dr"))
             for f in ("F_sr", "F_st"):
@@ -460,8 +466,8 @@ class _Reader:
                 mode = spec["fresnel"]
                 if mode not in FRESNEL_MODES:
                     raise self.error((*path, "fresnel"), f"unknown fresnel mode "
-                                     f"{_describe(mode)} (expected 'constant', 'dielectric' or "
-                                     f"'hall')")
+                                     f"{_describe(mode)} (expected one of: "
+                                     f"{', '.join(map(repr, FRESNEL_MODES))})")
                 mat["fresnel"] = mode
             out[name] = mat
         return out

@@ -162,7 +162,11 @@ def _write_toml(scene: Scene, files: dict[Any, str]) -> str:
     m = scene.materials
     for i, name in enumerate(m.names):
         out.append(f"[materials.{_key(name)}]")
+        conductor = m.fresnel(i) == "conductor"
         for f in MATERIAL_SCALARS:
+            if f == "eta" and conductor:  # a colour, with kappa
+                out += [f"eta = {_floats(m.eta_channels[i])}", f"kappa = {_floats(m.kappa[i])}"]
+                continue
             out.append(f"{f} = {_float(getattr(m, f)[i])}")
         def image(field):
             k = m.image(field, i)

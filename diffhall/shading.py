@@ -91,6 +91,9 @@ class ObjectMaterials:
     checker: list[bool]
     dielectric: list[bool]
     hall: list[bool]  # fresnel = "hall"
+    conductor: list[bool]  # fresnel = "conductor"
+    eta_channels: tuple  # a conductor's eta per channel
+    kappa: tuple  # a conductor's extinction per channel
     checker_box: list[bool]  # the checker is box-filtered over the footprint
     images: dict[str, list[int]]  # per image field, each object's texture (-1: none)
     curvature: Array  # each object's curvature seen from outside (1/radius, planes 0)
@@ -121,6 +124,8 @@ def object_materials(scene: Scene) -> ObjectMaterials:
         T=as_colour(per_object(m.T)),
         checker=[m.checker[i] for i in which], dielectric=[m.dielectric[i] for i in which],
         hall=[m.fresnel(i) == "hall" for i in which],
+        conductor=[m.fresnel(i) == "conductor" for i in which],
+        eta_channels=as_colour(per_object(m.eta_channels)), kappa=as_colour(per_object(m.kappa)),
         checker_box=[m.checker[i] and m.checker_box[i] for i in which], images=images,
         curvature=curvature,
     )
@@ -225,7 +230,7 @@ class Surface:
     n: Array
     n_t: Array
     F_dr: tuple  # the checker resolved
-    F_sr: tuple  # times R in the dielectric mode; Fr in the hall mode
+    F_sr: tuple  # times R in the dielectric and conductor modes; Fr in the hall mode
     F_st: tuple  # times 1 - R in the dielectric mode, 1 - Fr in the hall mode
     eta_near: Array  # index on V's side
     eta_far: Array  # index on the other side
@@ -308,6 +313,12 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
         Fr = tuple(hall.hall_reflectance(F0, R0, N, V, eta_near, eta_far) for F0 in F_sr)
         F_st = colour_where(hall_mode, tuple(F * (1.0 - R) for F, R in zip(F_st, Fr)), F_st)
         F_sr = colour_where(hall_mode, Fr, F_sr)
+    conductor = any_object(h.index, mats.conductor)
+    if conductor is not None:
+        # a metal seen from the medium: its own index is complex, per channel
+        R = tuple(hall.conductor_reflectance(N, V, eta_med, n, k) for n, k in zip(
+            at_colour(mats.eta_channels, "eta_channels"), at_colour(mats.kappa, "kappa")))
+        F_sr = colour_where(conductor, tuple(F * r for F, r in zip(F_sr, R)), F_sr)
     fields = fusion_barrier(dict(
         t=h.t, P=h.P, N=N, V=V, k_dr=at(mats.k_dr, "k_dr"), k_sr=at(mats.k_sr, "k_sr"),
         k_st=at(mats.k_st, "k_st"), n=at(mats.n, "n"), n_t=at(mats.n_t, "n_t"), F_dr=F_dr,
@@ -318,7 +329,7 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
 
 
 PROBED = ("k_dr", "k_sr", "k_st", "n", "n_t", "eta", "checker_size", "F_dr_a", "F_dr_b",
-          "F_sr", "F_st", "T")
+          "F_sr", "F_st", "T", "eta_channels", "kappa")
 """The material fields looked up per ray at the hits, which the reverse pass probes
 (:func:`diffhall.reverse_pass.material_probes`; ``checker_size`` has a derivative
 where the checker is box-filtered, and none where it is point-sampled)."""

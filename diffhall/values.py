@@ -116,7 +116,7 @@ def check_number(value: Any, rule: Rule, dtype: Any) -> float:
 
 _MATERIAL_RULES = {"k_dr": COEFFICIENT, "k_sr": COEFFICIENT, "k_st": COEFFICIENT,
                    "n": EXPONENT, "n_t": EXPONENT, "eta": POSITIVE, "F_dr": CHANNEL,
-                   "F_sr": CHANNEL, "F_st": CHANNEL, "T": CHANNEL}
+                   "F_sr": CHANNEL, "F_st": CHANNEL, "T": CHANNEL, "kappa": CHANNEL}
 _COLOURS = ("ambient", "ambient.color", "medium.T", "background", "render.background")
 
 

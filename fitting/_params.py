@@ -132,6 +132,9 @@ def _bound(scene: dh.Scene, path: str) -> str:
     if parts[0] == "materials":
         if field in ("k_dr", "k_sr", "k_st", "T"):
             return "unit"
+        if field == "eta" and scene.materials.fresnel(
+                scene.materials.index(parts[1])) == "conductor":
+            return "positive"  # a metal's eta per channel, often below 1
         if field == "eta":
             start = float(scene.get(path))
             return "below" if start < float(scene.medium.eta) else "above"

@@ -87,6 +87,9 @@ class Reference:
                 mat["F_dr"] = colour(m["F_dr"])
             for k in ("F_sr", "F_st", "T"):
                 mat[k] = colour(m[k])
+            if m["fresnel"] not in ("constant", "dielectric"):
+                raise ValueError(f"the reference knows the constant and dielectric Fresnel "
+                                 f"modes, not {m['fresnel']!r}")
             mat["dielectric"] = m["fresnel"] == "dielectric"
             self.materials[name] = mat
         self.objects = []
