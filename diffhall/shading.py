@@ -328,8 +328,9 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
     return Surface(hit=h.hit, index=h.index, **fields)
 
 
+CONDUCTOR_PROBED = ("eta_channels", "kappa")
 PROBED = ("k_dr", "k_sr", "k_st", "n", "n_t", "eta", "checker_size", "F_dr_a", "F_dr_b",
-          "F_sr", "F_st", "T", "eta_channels", "kappa")
+          "F_sr", "F_st", "T", *CONDUCTOR_PROBED)
 """The material fields looked up per ray at the hits, which the reverse pass probes
 (:func:`diffhall.reverse_pass.material_probes`; ``checker_size`` has a derivative
 where the checker is box-filtered, and none where it is point-sampled)."""
@@ -339,7 +340,9 @@ def material_table(mats: ObjectMaterials) -> dict:
     """The per-object values a node reads from the materials: the ``PROBED`` fields
     (arrays (O,), colours tuples of them) and ``k_st_F_st``, per object a colour of
     scalars (the shadow factor's)."""
-    table = {f: getattr(mats, f) for f in PROBED}
+    # a scene without a metal reads no conductor index: no probes for it either
+    fields = PROBED if any(mats.conductor) else PROBED[:-len(CONDUCTOR_PROBED)]
+    table = {f: getattr(mats, f) for f in fields}
     table["k_st_F_st"] = tuple(tuple(mats.k_st[k] * F[k] for F in mats.F_st)
                                for k in range(mats.k_st.shape[0]))
     return table
