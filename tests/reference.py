@@ -37,8 +37,16 @@ def normalize(v: np.ndarray) -> np.ndarray:
 
 
 def max0_pow(x: float, n: float) -> float:
-    """max(0, x)^n: 0 wherever x <= 0, for every n >= 0 (docs/model.md)."""
-    return x**n if x > 0 else 0.0
+    """max(0, x)^n: 0 wherever x <= 0, for every n >= 0, with docs/model.md's guards: a
+    base in (0, 1e-30) is read as 1e-30, and a power above e^40 is e^40."""
+    if x <= 0:
+        return 0.0
+    return math.exp(min(n * math.log(max(x, 1e-30)), 40.0))
+
+
+def attenuation(T: np.ndarray, dist: float) -> np.ndarray:
+    """T^dist per channel (docs/model.md), by :func:`max0_pow`."""
+    return np.array([max0_pow(float(t), dist) for t in T])
 
 
 def fresnel_unpolarised(cos_i: float, eta_1: float, eta_2: float) -> float:
@@ -245,7 +253,7 @@ class Reference:
         if level < self.depth and k_sr > 0:
             R_dir = 2.0 * NV * N - V
             I_sr, _, dist_r = self.radiance(P + OFFSET * N, R_dir, level + 1)
-            att = T_near**dist_r if dist_r is not None else 1.0
+            att = attenuation(T_near, dist_r) if dist_r is not None else 1.0
             terms["reflection_from_surfaces"] = k_sr * F_sr * I_sr * att
         if level < self.depth and k_st > 0:
             eta_r = eta_near / eta_far
@@ -254,7 +262,7 @@ class Reference:
             if radicand >= 0:
                 T_dir = (eta_r * NV - math.sqrt(radicand)) * N - eta_r * V
                 I_st, _, dist_t = self.radiance(P - OFFSET * N, T_dir, level + 1)
-                att = T_far**dist_t if dist_t is not None else 1.0
+                att = attenuation(T_far, dist_t) if dist_t is not None else 1.0
                 terms["transmission_from_surfaces"] = k_st * F_st * I_st * att
         return sum(terms.values()), terms, t
 
