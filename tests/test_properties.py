@@ -128,10 +128,13 @@ def test_every_pixel_finite_and_nonnegative(scenes, changes):
 
 def spec_with(changes: dict) -> dict:
     """SPEC with the values of ``changes`` (parameter paths, as scene.set takes them),
-    rounded to float32 as the float32 scene holds them (a draw like 1e-120 is 0 there)."""
+    rounded to float32 as the float32 scene holds them (a draw like 1e-120 is 0 there),
+    subnormals read as 0 as the float32 renderer reads them."""
     spec = copy.deepcopy(SPEC)
     for path, value in changes.items():
-        value = np.asarray(value, dtype=np.float32).astype(np.float64).tolist()
+        value = np.asarray(value, dtype=np.float32).astype(np.float64)
+        # XLA's CPU arithmetic flushes float32 subnormals (below 1.2e-38) to 0
+        value = np.where(np.abs(value) < np.finfo(np.float32).tiny, 0.0, value).tolist()
         head, *rest = path.split(".")
         if head == "materials":
             name, field = rest
