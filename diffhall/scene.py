@@ -489,7 +489,7 @@ def make_scene(
     ``materials`` maps a name to docs/scene_file.md fields (every one optional; ``F_dr`` may be
     ``{"checker": {"colors": [a, b], "size": s, "filter": "box" or "none"}}``; ``F_dr``,
     ``F_sr`` and ``F_st`` may be ``{"image": PATH or texels (h, w, C), "size": (su, sv)}``;
-    ``fresnel`` is ``"constant"``, ``"dielectric"`` or ``"hall"``). ``objects`` are dicts with
+    ``fresnel`` is one of :data:`FRESNEL_MODES`). ``objects`` are dicts with
     ``type`` ``"sphere"`` (``center``, ``radius``) or ``"plane"`` (``point``, ``normal``,
     optional ``u_axis``) and ``material``. ``lights`` are dicts with ``position``
     (x, y, z, w) and ``color``. Colours may be scalars, broadcast to ``n_channels``;
