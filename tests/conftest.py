@@ -3,10 +3,12 @@ compare with finite differences switch to float64 with ``jax.enable_x64(True)``.
 
 from __future__ import annotations
 
+import gc
 import os
 import shutil
 import tempfile
 
+import jax
 import pytest
 
 # The suite's compilation cache (docs/cache.md) is its own, never the user's: one
@@ -25,6 +27,19 @@ import diffhall as dh  # noqa: E402
 def pytest_unconfigure(config):
     if not hasattr(config, "workerinput") and not os.environ.get("DIFFHALL_TEST_CACHE_DIR"):
         shutil.rmtree(os.environ["DIFFHALL_CACHE_DIR"], ignore_errors=True)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """Drops every compiled program after each test file. XLA:CPU maps three memory
+    regions per compiled kernel and frees them only with the executable; a worker
+    that keeps all its files' programs reaches the kernel's limit on mappings
+    (vm.max_map_count, 65,530 by default) and aborts in the middle of a compilation.
+    Files rarely share a program, and those that do find it in the suite's
+    compilation cache."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 def small_scene(width: int = 16, height: int = 16, depth: int = 2) -> dh.Scene:
