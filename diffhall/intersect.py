@@ -1,10 +1,12 @@
 """Ray–primitive intersection: nearest hits and shadow-ray crossings.
 
 Rays are a batch of ``Vec3`` (one array per component, see :mod:`diffhall.vec`);
-primitives are few and their number static, so each ray is tested against each
-of them in an unrolled loop (brute force) that XLA fuses into one pass over the
-rays. A miss is ``inf`` in the comparisons, never a Python ``if``; the values
-that flow on are guarded so that misses stay finite.
+primitives are data, :class:`Primitives`: one array per field over all primitives of
+a kind. Each ray is tested against every primitive at once, as arrays of shape
+(rays, objects) (brute force; the compiled program is the same for any number of
+objects), and each ray's hit object's fields are gathered by its index. A miss is
+``inf`` in the comparisons, never a Python ``if``; the values that flow on are
+guarded so that misses stay finite.
 """
 
 from __future__ import annotations
@@ -26,23 +28,46 @@ RAY_OFFSET = 1e-4
 
 
 @dataclasses.dataclass
-class Primitive:
-    """One sphere (``center``, ``radius``) or plane (``point``, unit outward ``normal``)."""
+class Primitives:
+    """Every sphere and plane of a scene, as arrays (components of shape (S,) or (P,)).
 
-    is_sphere: bool
-    center: Vec3 | None = None  # a sphere's centre (scalar components)
-    radius: Array | None = None  # a sphere's radius
-    point: Vec3 | None = None  # a point on a plane
-    normal: Vec3 | None = None  # a plane's unit outward normal
+    Objects are numbered spheres first, then planes: object k < S is sphere k, object
+    S + j plane j."""
+
+    center: Vec3  # the spheres' centres
+    radius: Array  # the spheres' radii (S,)
+    point: Vec3  # a point on each plane
+    normal: Vec3  # the planes' unit outward normals
+    u_axis: Vec3  # the direction of an image texture's u on each plane
+
+    @property
+    def n_spheres(self) -> int:
+        """S, the number of spheres."""
+        return self.radius.shape[0]
+
+    @property
+    def n_objects(self) -> int:
+        """The number of objects, spheres and planes."""
+        return self.radius.shape[0] + self.point.x.shape[0]
 
 
-def primitives(scene) -> list[Primitive]:
+jax.tree_util.register_dataclass(
+    Primitives, data_fields=["center", "radius", "point", "normal", "u_axis"], meta_fields=[])
+
+
+def make_primitives(center, radius, point, normal, u_axis=None) -> Primitives:
+    """:class:`Primitives` from arrays (S, 3), (S,), (P, 3), (P, 3) and (P, 3); the
+    normals are normalised here."""
+    point = jnp.asarray(point)
+    u_axis = jnp.zeros_like(point) if u_axis is None else u_axis
+    return Primitives(Vec3.of(center), jnp.asarray(radius), Vec3.of(point),
+                      safe_normalize(Vec3.of(normal)), Vec3.of(u_axis))
+
+
+def primitives(scene) -> Primitives:
     """The scene's primitives in object order: spheres first, then planes."""
-    out = [Primitive(True, center=Vec3.of(c), radius=r)
-           for c, r in zip(scene.spheres.center, scene.spheres.radius)]
-    out += [Primitive(False, point=Vec3.of(p), normal=safe_normalize(Vec3.of(n)))
-            for p, n in zip(scene.planes.point, scene.planes.normal)]
-    return out
+    return make_primitives(scene.spheres.center, scene.spheres.radius, scene.planes.point,
+                           scene.planes.normal, scene.planes.u_axis)
 
 
 def sphere_roots(o: Vec3, d: Vec3, center: Vec3, radius: Array) -> tuple[Array, Array, Array]:
@@ -61,15 +86,40 @@ def plane_root(o: Vec3, d: Vec3, point: Vec3, normal: Vec3) -> tuple[Array, Arra
     return safe_div(dot(point - o, normal), denom), denom != 0
 
 
-def first_root(prim: Primitive, o: Vec3, d: Vec3) -> tuple[Array, Array]:
-    """The nearest root at t > 0 of one primitive (a sphere's far side from inside)."""
-    if prim.is_sphere:
-        t0, t1, ok = sphere_roots(o, d, prim.center, prim.radius)
-        # the near root if it lies ahead, else the far one (a ray inside the sphere)
-        t = jnp.where(t0 > 0, t0, t1)
-    else:
-        t, ok = plane_root(o, d, prim.point, prim.normal)
-    return t, ok & (t > 0)
+def _against_objects(v: Vec3) -> Vec3:
+    """Rays' vectors with a trailing axis that broadcasts against the objects'."""
+    return Vec3(v.x[..., None], v.y[..., None], v.z[..., None])
+
+
+def _first_roots_by_kind(prims: Primitives, o: Vec3, d: Vec3) -> tuple[Array, Array]:
+    """Every sphere's and every plane's nearest root at t > 0 along each ray (a
+    sphere's far side from inside), inf where there is none: arrays (..., S) and
+    (..., P). An empty kind has one column of inf."""
+    o, d = _against_objects(o), _against_objects(d)
+    t0, t1, ok = sphere_roots(o, d, prims.center, prims.radius)
+    # the near root if it lies ahead, else the far one (a ray inside the sphere)
+    t_sphere = jnp.where(t0 > 0, t0, t1)
+    t_sphere = jnp.where(ok & (t_sphere > 0), t_sphere, jnp.inf)
+    t_plane, ok = plane_root(o, d, prims.point, prims.normal)
+    t_plane = jnp.where(ok & (t_plane > 0), t_plane, jnp.inf)
+    shape = jnp.broadcast_shapes(t_sphere.shape[:-1], t_plane.shape[:-1])
+    return tuple(jnp.full((*shape, 1), jnp.inf, t.dtype) if t.shape[-1] == 0 else t
+                 for t in (t_sphere, t_plane))
+
+
+def first_roots(prims: Primitives, o: Vec3, d: Vec3) -> Array:
+    """Every object's nearest root at t > 0 along each ray, inf where there is none:
+    an array (..., objects), spheres then planes."""
+    t_sphere, t_plane = _first_roots_by_kind(prims, o, d)
+    return _concat(t_sphere[..., :prims.n_spheres],
+                   t_plane[..., :prims.n_objects - prims.n_spheres])
+
+
+def _concat(spheres: Array, planes: Array) -> Array:
+    """Per-object arrays of the spheres and of the planes side by side (..., objects)."""
+    shape = jnp.broadcast_shapes(spheres.shape[:-1], planes.shape[:-1])
+    return jnp.concatenate([jnp.broadcast_to(spheres, (*shape, spheres.shape[-1])),
+                            jnp.broadcast_to(planes, (*shape, planes.shape[-1]))], axis=-1)
 
 
 @dataclasses.dataclass
@@ -81,99 +131,146 @@ class Hit:
     index: Int[Array, " N"]  # which object was hit (-1 where it missed)
     P: Vec3  # hit point (the origin where it missed)
     N_out: Vec3  # outward unit normal at P (0 where it missed)
+    at: HitParameters  # the hit object's parameters
 
 
-def nearest_hit(prims: list[Primitive], o: Vec3, d: Vec3) -> Hit:
+@dataclasses.dataclass
+class HitParameters:
+    """Per ray, the parameters of the object it hit (:func:`hit_parameters`)."""
+
+    center: Vec3  # a sphere's centre
+    radius: Array  # a sphere's radius
+    point: Vec3  # a plane's point
+    normal: Vec3  # a plane's unit outward normal
+    u_axis: Vec3  # a plane's texture u axis
+
+
+jax.tree_util.register_dataclass(
+    HitParameters, data_fields=["center", "radius", "point", "normal", "u_axis"],
+    meta_fields=[])
+
+
+def nearest_hit(prims: Primitives, o: Vec3, d: Vec3) -> Hit:
     """The nearest surface at t > 0 along each ray (spheres seen from inside included).
 
     Which object is nearest has no derivative; t's derivative is that of the hit
     object's root alone (:func:`_hit_distance`), and the normal is formed once from
     the hit object's parameters, not per object and then selected."""
     stop = jax.lax.stop_gradient
-    t_best = jnp.full(jnp.broadcast_shapes(*(a.shape for a in (*o, *d))), jnp.inf,
-                      dtype=jnp.result_type(o.x, d.x))
-    index = jnp.full(t_best.shape, -1)
-    for k, prim in enumerate(prims):
-        t, ok = first_root(_stopped(prim), stop(o), stop(d))
-        # strict: on a tie the first object keeps the hit
-        closer = ok & (t < t_best)
-        t_best = jnp.where(closer, t, t_best)
-        index = jnp.where(closer, k, index)
-    hit = index >= 0
+    t_sphere, t_plane = _first_roots_by_kind(stop(prims), stop(o), stop(d))
+    # per kind, the nearest root and its object; argmin takes the first of equal
+    # roots, and spheres come first: on a tie the first object keeps the hit
+    best_sphere, best_plane = jnp.min(t_sphere, axis=-1), jnp.min(t_plane, axis=-1)
+    t_best = jnp.minimum(best_sphere, best_plane)
+    hit = t_best < jnp.inf
+    index = jnp.where(best_sphere <= best_plane, jnp.argmin(t_sphere, axis=-1),
+                      prims.n_spheres + jnp.argmin(t_plane, axis=-1))
+    index = jnp.where(hit, index, -1)
     # stored: the tangents below read them, and XLA would otherwise repeat the whole
     # search in each tangent's loop (for every row of jacfwd's batched tangents)
     index, t_best = fusion_barrier((index.astype(t_best.dtype), jnp.where(hit, t_best, 0.0)),
                                    jnp.zeros_like(t_best) + d.x)
     index = index.astype(int)
-    at = hit_parameters(prims, index, t_best.dtype)
-    t = _hit_distance(tuple(p.is_sphere for p in prims), t_best, index, o, d, at)
+    at = hit_parameters(prims, index)
+    t = _hit_distance(prims.n_spheres, t_best, index, o, d, at)
     P = o + d * t
-    centre, _, _, normal = at
-    N_out = normal
-    on_sphere = any_object(index, [p.is_sphere for p in prims])
-    if on_sphere is not None:
-        N_out = select(on_sphere, safe_normalize(P - centre), N_out)
-    return Hit(hit, t, index, P, N_out)
+    on_sphere = index < prims.n_spheres
+    N_out = select(on_sphere, safe_normalize(P - at.center), at.normal)
+    zero = jnp.zeros_like(t)
+    N_out = select(index >= 0, N_out, Vec3(zero, zero, zero))
+    return Hit(hit, t, index, P, N_out, at)
 
 
-def _stopped(prim: Primitive) -> Primitive:
-    return Primitive(prim.is_sphere, **{
-        f: jax.lax.stop_gradient(getattr(prim, f))
-        for f in ("center", "radius", "point", "normal") if getattr(prim, f) is not None})
+FEW_OBJECTS = 8
+"""Up to this many objects, a ray's value of a per-object array is selected from the
+array's rows by a chain of ``where``s, which XLA fuses into the loops that read it;
+beyond it, gathered by index (a gather is a kernel of its own on the CPU, which costs
+a handful of objects more than the chain)."""
 
 
-def any_object(index: Array, flags: list[bool]) -> Array | None:
-    """Whether each ray hit an object whose static flag is set (None: no object has it)."""
+def object_slot(index: Array, n: int) -> Array:
+    """An object index (int or float, -1 for none) as a valid index into n values."""
+    return jnp.clip(index.astype(jnp.int32), 0, max(n - 1, 0))
+
+
+def gather_by_object(index: Array, tables):
+    """Each ray's value of every per-object array in ``tables`` (a pytree of arrays
+    (O,)) at the object it hit; 0 (False) where index is -1 (a miss)."""
+    return jax.tree.map(lambda values: _by_object(index, values), tables)
+
+
+def _by_object(index: Array, values: Array) -> Array:
+    n = values.shape[0]
+    zero = jnp.zeros((), values.dtype)
+    if n <= FEW_OBJECTS:
+        out = jnp.full(index.shape, zero)
+        for k in range(n):
+            out = jnp.where(index == k, values[k], out)
+        return out
+    return jnp.where(index >= 0, jnp.take(values, object_slot(index, n)), zero)
+
+
+def by_object(index: Array, values: Array) -> Array:
+    """values[index] per ray (values (O,)), 0 where index is -1 (a miss)."""
+    return gather_by_object(index, values)
+
+
+def object_flags(flags) -> Array | None:
+    """A static flag per object as a constant boolean array (None: no object has it;
+    True: every object has it)."""
+    flags = [bool(f) for f in flags]
     if not any(flags):
         return None
-    out = jnp.zeros(index.shape, bool)
-    for k, flag in enumerate(flags):
-        if flag:
-            out = out | (index == k)
-    return out
+    return jnp.asarray(flags)
 
 
-def hit_parameters(prims: list[Primitive], index: Array, dtype
-                   ) -> tuple[Vec3, Array, Vec3, Vec3]:
-    """Per ray, the parameters of the object it hit: a sphere's centre and radius, a
-    plane's point and normal (zeros for the other kind and where the ray missed)."""
-    zero = jnp.zeros(index.shape, dtype)
-    zeros = Vec3(zero, zero, zero)
-    centre, radius, point, normal = zeros, zero, zeros, zeros
-    for k, prim in enumerate(prims):
-        on = index == k
-        if prim.is_sphere:
-            centre = select(on, prim.center, centre)
-            radius = jnp.where(on, prim.radius, radius)
-        else:
-            point = select(on, prim.point, point)
-            normal = select(on, prim.normal, normal)
-    return centre, radius, point, normal
+def any_object(index: Array, flags) -> Array | None:
+    """Whether each ray hit an object whose static flag is set (None: no object has it)."""
+    table = object_flags(flags)
+    if table is None:
+        return None
+    return by_object(index, table)
+
+
+def hit_parameters(prims: Primitives, index: Array) -> HitParameters:
+    """Per ray, the parameters of the object it hit, gathered: a sphere's centre and
+    radius, a plane's point, normal and u axis (zeros for the other kind and where the
+    ray missed)."""
+    S, P = prims.n_spheres, prims.n_objects - prims.n_spheres
+    dtype = prims.radius.dtype
+
+    def spheres_then_planes(sphere_values, plane_values):
+        zeros = jnp.zeros
+        return jnp.concatenate([zeros(S, dtype) if sphere_values is None else sphere_values,
+                                zeros(P, dtype) if plane_values is None else plane_values])
+
+    tables = HitParameters(
+        center=Vec3(*(spheres_then_planes(c, None) for c in prims.center)),
+        radius=spheres_then_planes(prims.radius, None),
+        point=Vec3(*(spheres_then_planes(None, c) for c in prims.point)),
+        normal=Vec3(*(spheres_then_planes(None, c) for c in prims.normal)),
+        u_axis=Vec3(*(spheres_then_planes(None, c) for c in prims.u_axis)))
+    return gather_by_object(index, tables)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _hit_distance(kinds: tuple[bool, ...], t: Array, index: Array, o: Vec3, d: Vec3,
-                  at: tuple) -> Array:
+def _hit_distance(n_spheres: int, t: Array, index: Array, o: Vec3, d: Vec3,
+                  at: HitParameters) -> Array:
     """The distance ``t`` to each ray's nearest hit (0 where it missed), found by
     testing every object, given as is; its JVP is that of the hit object's root,
     from ``at`` = :func:`hit_parameters` (the other objects' roots have none)."""
     return t
 
 
-def _hit_distance_jvp(kinds, primals, tangents):
+def _hit_distance_jvp(n_spheres, primals, tangents):
     t, index, o, d, at = primals
     _, _, do, dd, dat = tangents
 
     def root(o, d, at):
-        centre, radius, point, normal = at
-        t_sphere = t_plane = jnp.zeros_like(t)
-        if any(kinds):
-            t0, t1, _ = sphere_roots(o, d, centre, radius)
-            t_sphere = jnp.where(t0 > 0, t0, t1)
-        if not all(kinds):
-            t_plane, _ = plane_root(o, d, point, normal)
-        on_sphere = any_object(index, list(kinds))
-        root_t = t_plane if on_sphere is None else jnp.where(on_sphere, t_sphere, t_plane)
+        t0, t1, _ = sphere_roots(o, d, at.center, at.radius)
+        t_sphere = jnp.where(t0 > 0, t0, t1)
+        t_plane, _ = plane_root(o, d, at.point, at.normal)
+        root_t = jnp.where(index < n_spheres, t_sphere, t_plane)
         return jnp.where(index >= 0, root_t, 0.0)
 
     # root is elementwise over the rays, so its VJP of ones is each ray's partial
@@ -185,38 +282,36 @@ def _hit_distance_jvp(kinds, primals, tangents):
              if not isinstance(x, SymbolicZero)]
     # the primal through _hit_distance again, so that outer derivatives (nested jvp,
     # Hessians) reach its rule too: t itself, a stopped search, has none
-    return (_hit_distance(kinds, t, index, o, d, at),
+    return (_hit_distance(n_spheres, t, index, o, d, at),
             sum(terms) if terms else jnp.zeros_like(t))
 
 
 _hit_distance.defjvp(_hit_distance_jvp, symbolic_zeros=True)
 
 
-def by_object(index: Int[Array, " N"], values: Float[Array, " O"]) -> Float[Array, " N"]:
-    """values[index] per ray, 0 where index is -1 (a miss).
+def surface_crossings(prims: Primitives, o: Vec3, d: Vec3, t_max: Array) -> Array:
+    """How often (0, 1 or 2) each ray crosses each object's surface strictly between 0
+    and t_max (which may be inf), as floats (objects, ...): objects lead, so that the
+    product over them reads contiguous rows."""
+    o, d = _leading_objects(o), _leading_objects(d)
+    t_max = t_max[None]
+    column = lambda a: a.reshape(-1, *(1,) * (t_max.ndim - 1))  # noqa: E731
+    per_object = lambda v: Vec3(*map(column, v))  # noqa: E731
+    t0, t1, ok = sphere_roots(o, d, per_object(prims.center), column(prims.radius))
+    # a tangent ray (disc = 0) touches without crossing
+    ok = ok & (t1 > t0)
+    dtype = t_max.dtype
+    spheres = sum((ok & (t > 0) & (t < t_max)).astype(dtype) for t in (t0, t1))
+    t, ok = plane_root(o, d, per_object(prims.point), per_object(prims.normal))
+    planes = (ok & (t > 0) & (t < t_max)).astype(dtype)
+    shape = jnp.broadcast_shapes(spheres.shape[1:], planes.shape[1:])
+    return jnp.concatenate([jnp.broadcast_to(spheres, (spheres.shape[0], *shape)),
+                            jnp.broadcast_to(planes, (planes.shape[0], *shape))], axis=0)
 
-    A chain of ``where``s over the few objects: it fuses into the loop over the rays
-    (a gather or a one-hot matmul is a kernel of its own on the CPU), and its
-    derivative is a sum per object, not a scatter.
-    """
-    out = jnp.zeros(index.shape, values.dtype)
-    for k in range(values.shape[0]):
-        out = jnp.where(index == k, values[k], out)
-    return out
 
-
-def crossings(prim: Primitive, o: Vec3, d: Vec3, t_max: Array) -> tuple[Array, ...]:
-    """The masks of one primitive's surface crossings strictly between 0 and t_max.
-
-    A sphere gives two masks (entry and exit), a plane one. ``t_max`` may be inf.
-    """
-    if prim.is_sphere:
-        t0, t1, ok = sphere_roots(o, d, prim.center, prim.radius)
-        # a tangent ray (disc = 0) touches without crossing
-        ok = ok & (t1 > t0)
-        return (ok & (t0 > 0) & (t0 < t_max), ok & (t1 > 0) & (t1 < t_max))
-    t, ok = plane_root(o, d, prim.point, prim.normal)
-    return (ok & (t > 0) & (t < t_max),)
+def _leading_objects(v: Vec3) -> Vec3:
+    """Rays' vectors with a leading axis that broadcasts against the objects'."""
+    return Vec3(v.x[None], v.y[None], v.z[None])
 
 
 def offset_origin(P: Vec3, N: Vec3, towards: Vec3) -> Vec3:

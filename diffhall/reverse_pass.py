@@ -59,10 +59,15 @@ from .vec import Vec3
 
 def material_probes(table: dict, like: Array) -> dict:
     """Zeros per ray for each value of :func:`material_table` (its structure, each
-    leaf ``like``'s shape). Added where a node reads those values, their cotangents
-    are the per-ray cotangents of what the node read: reverse mode then sums them per
-    object once for all nodes (:func:`probe_sums`) instead of once per node."""
-    return jax.tree.map(lambda _: jnp.zeros_like(like), table)
+    leaf ``like``'s shape; the shadow factor's ``k_st_F_st`` per object and ray).
+    Added where a node reads those values, their cotangents are the per-ray cotangents
+    of what the node read: reverse mode then sums them per object once for all nodes
+    (:func:`probe_sums`) instead of once per node."""
+    probes = {f: jax.tree.map(lambda _: jnp.zeros_like(like), v) for f, v in table.items()
+              if f != "k_st_F_st"}
+    probes["k_st_F_st"] = tuple(jnp.zeros((kF.shape[0], *like.shape), like.dtype)
+                                for kF in table["k_st_F_st"])
+    return probes
 
 
 def probe_sums(ct_probes: dict, index: Array, n_objects: int) -> dict:
@@ -75,7 +80,9 @@ def probe_sums(ct_probes: dict, index: Array, n_objects: int) -> dict:
     # orientation much faster than (fields, rays) @ (rays, objects)
     sums = (one_hot.T @ jnp.stack([x.reshape(-1) for x in leaves], axis=1)).T
     out = jax.tree.unflatten(treedef, list(sums))
-    out["k_st_F_st"] = jax.tree.map(jnp.sum, ct_probes["k_st_F_st"])
+    # each leaf (nodes, objects, rays): summed over the nodes and the rays
+    out["k_st_F_st"] = tuple(x.sum(axis=tuple(i for i in range(x.ndim) if i != 1))
+                             for x in ct_probes["k_st_F_st"])
     return out
 
 
@@ -83,7 +90,7 @@ class _Forward(NamedTuple):
     """What the forward scan carries: buffers with one slot per node, written in place."""
 
     records: dict  # each node's record (and one slot, never written, for a leaf's children)
-    counts: list  # each node's shadow rays' crossing counts, per light and object
+    counts: list  # each node's shadow rays' crossing counts, per light (objects, rays)
     image: tuple  # the colour accumulated so far
 
 

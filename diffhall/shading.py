@@ -18,17 +18,19 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Float
 
 from . import hall, textures
 from .fusion_barrier import fusion_barrier
 from .intersect import (
-    Primitive,
-    any_object,
-    by_object,
-    crossings,
+    Primitives,
+    gather_by_object,
     nearest_hit,
+    object_flags,
     offset_origin,
+    surface_crossings,
 )
 from .safe import (
     dot,
@@ -102,16 +104,17 @@ class ObjectMaterials:
 def object_materials(scene: Scene) -> ObjectMaterials:
     m = scene.materials
     which = list(scene.spheres.material + scene.planes.material)
-    # static indices: plain slices (a gather by an index array breaks inside shard_map)
-    per_object = lambda x: jnp.stack([x[i] for i in which])  # noqa: E731
+    # each object's material: one gather by a constant index array over the objects
+    material_of = np.asarray(which, dtype=np.int32)
+    per_object = lambda x: jnp.take(x, material_of, axis=0)  # noqa: E731
     images = {f: [m.image(f, i) for i in which] for f in IMAGE_FIELDS}
     F_sr, F_st = per_object(m.F_sr), per_object(m.F_st)
-    for k, texture in enumerate(images["F_st"]):
-        if texture >= 0:
-            # what shadow rays crossing the object see: the image's mean colour, without
-            # a derivative (docs/model.md)
-            mean = jax.lax.stop_gradient(scene.textures[texture].texels.mean(axis=(0, 1)))
-            F_st = F_st.at[k].set(mean)
+    for texture in sorted(set(images["F_st"]) - {-1}):
+        # what shadow rays crossing the object see: the image's mean colour, without
+        # a derivative (docs/model.md)
+        mean = jax.lax.stop_gradient(scene.textures[texture].texels.mean(axis=(0, 1)))
+        uses = np.asarray(images["F_st"]) == texture
+        F_st = jnp.where(uses[:, None], mean, F_st)
     radius = scene.spheres.radius
     curvature = jnp.concatenate([safe_div(jnp.ones_like(radius), radius),
                                  jnp.zeros(len(scene.planes.material), radius.dtype)])
@@ -192,17 +195,22 @@ def child_cones(s: Surface, spread: Array, T_dir: Vec3) -> tuple[Array, Array]:
     return reflected, transmitted
 
 
-def image_colour(scene: Scene, k: int, texture: int, P: Vec3, footprint: Array) -> tuple:
-    """Texture ``texture`` on object k at the hits P, filtered over the footprint."""
+def image_colour(scene: Scene, texture: int, h, footprint: Array,
+                 on_spheres: bool, on_planes: bool) -> tuple:
+    """Texture ``texture`` at the hits ``h`` (a :class:`~diffhall.intersect.Hit`),
+    filtered over the footprint, as the objects of the kinds it is on map it."""
     tex = scene.textures[texture]
-    n_spheres = len(scene.spheres.material)
-    if k < n_spheres:
-        u, v = textures.sphere_uv(P, scene.spheres.center[k], scene.spheres.radius[k],
-                                  tex.size)
-    else:
-        j = k - n_spheres
-        u, v = textures.plane_uv(P, scene.planes.point[j], scene.planes.normal[j],
-                                 scene.planes.u_axis[j], tex.size)
+    at = h.at
+    if on_spheres:
+        u, v = textures.sphere_uv(h.P, at.center.array(), at.radius, tex.size)
+    if on_planes:
+        uv = textures.plane_uv(h.P, at.point.array(), at.normal.array(), at.u_axis.array(),
+                               tex.size)
+        if on_spheres:
+            on_sphere = h.index < len(scene.spheres.material)
+            u, v = (jnp.where(on_sphere, a, b) for a, b in zip((u, v), uv))
+        else:
+            u, v = uv
     levels = textures.mip_levels(tex.texels)
     return textures.filtered_lookup(levels, u, v, footprint / tex.size[0],
                                     footprint / tex.size[1])
@@ -241,7 +249,7 @@ class Surface:
     curvature: Array  # the surface's curvature on V's side (+1/r convex, planes 0)
 
 
-def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: Vec3, d: Vec3,
+def surface_at(scene: Scene, prims: Primitives, mats: ObjectMaterials, o: Vec3, d: Vec3,
                cone: tuple[Array, Array], probes: dict | None = None) -> Surface:
     """Trace rays (o, d) to their nearest hits and gather the material there.
 
@@ -255,73 +263,92 @@ def surface_at(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, o: V
         (h.index.astype(h.t.dtype), h.t, h.P, h.N_out), d.x)
     h.hit = h.index >= 0  # from the stored index, not the intersection chain again
 
-    def at(values, field):
-        value = by_object(h.index, values)
-        return value if probes is None else value + probes[field]
+    # every per-object value this node reads, gathered at once
+    tables = dict(k_dr=mats.k_dr, k_sr=mats.k_sr, k_st=mats.k_st, n=mats.n, n_t=mats.n_t,
+                  eta=mats.eta, F_dr_a=mats.F_dr_a, F_sr=mats.F_sr, F_st=mats.F_st, T=mats.T,
+                  curvature=mats.curvature)
+    flags = dict(checker=mats.checker, checker_box=mats.checker_box,
+                 dielectric=mats.dielectric, hall=mats.hall, conductor=mats.conductor)
+    n_spheres = len(scene.spheres.material)
+    image_uses = {}
+    for field in IMAGE_FIELDS:
+        which = np.asarray(mats.images[field])
+        for texture in sorted(set(which.tolist()) - {-1}):
+            image_uses[field, texture] = which == texture
+            flags[f"{field}_image_{texture}"] = which == texture
+    flags = {k: object_flags(v) for k, v in flags.items()}
+    flags = {k: v for k, v in flags.items() if v is not None}
+    if "checker" in flags:
+        tables.update(F_dr_b=mats.F_dr_b, checker_size=mats.checker_size)
+    if "conductor" in flags:
+        tables.update(eta_channels=mats.eta_channels, kappa=mats.kappa)
+    looked, flag = gather_by_object(h.index, (tables, flags))
 
-    def at_colour(values, field):
-        colour = tuple(by_object(h.index, v) for v in values)
-        return colour if probes is None else tuple(map(jnp.add, colour, probes[field]))
+    def at(field):
+        value = looked[field]
+        if probes is None:
+            return value
+        return (tuple(map(jnp.add, value, probes[field])) if type(value) is tuple
+                else value + probes[field])
 
     V = -d
     inside = dot(h.N_out, d) > 0  # the outward normal points along d
     N = select(inside, -h.N_out, h.N_out)
     # misses read 0: keep their index positive so ratios stay finite
-    eta_mat = jnp.where(h.hit, at(mats.eta, "eta"), 1.0)
+    eta_mat = jnp.where(h.hit, at("eta"), 1.0)
     eta_med = scene.medium.eta
     eta_near = jnp.where(inside, eta_mat, eta_med)
     eta_far = jnp.where(inside, eta_med, eta_mat)
-    T_mat, T_med = at_colour(mats.T, "T"), as_colour(scene.medium.T)
+    T_mat, T_med = at("T"), as_colour(scene.medium.T)
     T_near = colour_where(inside, T_mat, T_med)
     T_far = colour_where(inside, T_med, T_mat)
     width = cone_width(cone, h.t)
     footprint = width * jax.lax.rsqrt(jnp.maximum(dot(N, V), FOOTPRINT_COS_FLOOR))
-    curvature = by_object(h.index, mats.curvature)
+    curvature = looked["curvature"]
     curvature = jnp.where(inside, -curvature, curvature)
-    F_dr = at_colour(mats.F_dr_a, "F_dr_a")
-    checker = any_object(h.index, mats.checker)
-    if checker is not None:
-        F_dr_b = at_colour(mats.F_dr_b, "F_dr_b")
-        size = at(mats.checker_size, "checker_size")
-        parity = checker & checker_parity(h.P, size)
+    F_dr = at("F_dr_a")
+    if "checker" in flag:
+        F_dr_b = at("F_dr_b")
+        size = at("checker_size")
+        parity = flag["checker"] & checker_parity(h.P, size)
         point_sampled = colour_where(parity, F_dr_b, F_dr)
-        box = any_object(h.index, mats.checker_box)
-        if box is not None:
+        if "checker_box" in flag:
+            box = flag["checker_box"]
             weight = textures.checker_weight(h.P, jnp.where(size > 0, size, 1.0),
                                              footprint_extents(width, N, V), filtered=True)
             filtered = tuple(a + (b - a) * weight for a, b in zip(F_dr, F_dr_b))
             F_dr = colour_where(box, filtered, point_sampled)
         else:
             F_dr = point_sampled
-    F_sr, F_st = at_colour(mats.F_sr, "F_sr"), at_colour(mats.F_st, "F_st")
+    F_sr, F_st = at("F_sr"), at("F_st")
     looked_up = {"F_dr": F_dr, "F_sr": F_sr, "F_st": F_st}
-    for field in IMAGE_FIELDS:
-        for k, texture in enumerate(mats.images[field]):
-            if texture >= 0:
-                colour = image_colour(scene, k, texture, h.P, footprint)
-                looked_up[field] = colour_where(h.index == k, colour, looked_up[field])
+    for (field, texture), uses in image_uses.items():
+        colour = image_colour(scene, texture, h, footprint, bool(uses[:n_spheres].any()),
+                              bool(uses[n_spheres:].any()))
+        looked_up[field] = colour_where(flag[f"{field}_image_{texture}"], colour,
+                                        looked_up[field])
     F_dr, F_sr, F_st = looked_up["F_dr"], looked_up["F_sr"], looked_up["F_st"]
-    dielectric = any_object(h.index, mats.dielectric)
-    if dielectric is not None:
+    if "dielectric" in flag:
+        dielectric = flag["dielectric"]
         R = hall.dielectric_reflectance(N, V, eta_near, eta_far)
         F_sr = colour_where(dielectric, tuple(F * R for F in F_sr), F_sr)
         F_st = colour_where(dielectric, tuple(F * (1.0 - R) for F in F_st), F_st)
-    hall_mode = any_object(h.index, mats.hall)
-    if hall_mode is not None:
+    if "hall" in flag:
+        hall_mode = flag["hall"]
         # F_sr is F0, the colour at normal incidence; R0 its mean over the channels
         R0 = sum(F_sr) / len(F_sr)
         Fr = tuple(hall.hall_reflectance(F0, R0, N, V, eta_near, eta_far) for F0 in F_sr)
         F_st = colour_where(hall_mode, tuple(F * (1.0 - R) for F, R in zip(F_st, Fr)), F_st)
         F_sr = colour_where(hall_mode, Fr, F_sr)
-    conductor = any_object(h.index, mats.conductor)
-    if conductor is not None:
+    if "conductor" in flag:
+        conductor = flag["conductor"]
         # a metal seen from the medium: its own index is complex, per channel
         R = tuple(hall.conductor_reflectance(N, V, eta_med, n, k) for n, k in zip(
-            at_colour(mats.eta_channels, "eta_channels"), at_colour(mats.kappa, "kappa")))
+            at("eta_channels"), at("kappa")))
         F_sr = colour_where(conductor, tuple(F * r for F, r in zip(F_sr, R)), F_sr)
     fields = fusion_barrier(dict(
-        t=h.t, P=h.P, N=N, V=V, k_dr=at(mats.k_dr, "k_dr"), k_sr=at(mats.k_sr, "k_sr"),
-        k_st=at(mats.k_st, "k_st"), n=at(mats.n, "n"), n_t=at(mats.n_t, "n_t"), F_dr=F_dr,
+        t=h.t, P=h.P, N=N, V=V, k_dr=at("k_dr"), k_sr=at("k_sr"),
+        k_st=at("k_st"), n=at("n"), n_t=at("n_t"), F_dr=F_dr,
         F_sr=F_sr, F_st=F_st, eta_near=eta_near, eta_far=eta_far, T_near=T_near,
         T_far=T_far, width=width, footprint=footprint, curvature=curvature,
     ), d.x)
@@ -338,13 +365,12 @@ where the checker is box-filtered, and none where it is point-sampled)."""
 
 def material_table(mats: ObjectMaterials) -> dict:
     """The per-object values a node reads from the materials: the ``PROBED`` fields
-    (arrays (O,), colours tuples of them) and ``k_st_F_st``, per object a colour of
-    scalars (the shadow factor's)."""
+    (arrays (O,), colours tuples of them) and ``k_st_F_st``, the shadow factor's
+    colour per object (a colour of arrays (O,))."""
     # a scene without a metal reads no conductor index: no probes for it either
     fields = PROBED if any(mats.conductor) else PROBED[:-len(CONDUCTOR_PROBED)]
     table = {f: getattr(mats, f) for f in fields}
-    table["k_st_F_st"] = tuple(tuple(mats.k_st[k] * F[k] for F in mats.F_st)
-                               for k in range(mats.k_st.shape[0]))
+    table["k_st_F_st"] = tuple(mats.k_st * F for F in mats.F_st)
     return table
 
 
@@ -358,25 +384,61 @@ def light_direction(position: Float[Array, " 4"], P: Vec3) -> tuple[Vec3, Array]
     return L, dist
 
 
-def crossing_counts(prims: list[Primitive], P: Vec3, N: Vec3, L: Vec3, dist: Array
-                    ) -> tuple:
-    """Per object, how often (0, 1 or 2) the shadow ray from P towards the light crosses
-    its surface strictly before the light, as floats per ray (no derivative)."""
+def crossing_counts(prims: Primitives, P: Vec3, N: Vec3, L: Vec3, dist: Array) -> Array:
+    """How often (0, 1 or 2) the shadow ray from P towards the light crosses each
+    object's surface strictly before the light: floats (objects, N), no derivative."""
     o = jax.lax.stop_gradient(offset_origin(P, N, L))
     L = jax.lax.stop_gradient(L)
-    return tuple(sum(c.astype(dist.dtype) for c in crossings(prim, o, L, dist))
-                 for prim in prims)
+    return surface_crossings(prims, o, L, dist)
 
 
-def shadow_factor(counts: tuple, k_st_F_st: list[tuple]) -> tuple:
+def shadow_factor(counts: Array, k_st_F_st: tuple) -> tuple:
     """S_j: the product of k_st F_st over every crossing strictly between P and the
-    light, from :func:`crossing_counts`. ``k_st_F_st`` holds, per object, a colour of
-    per-ray arrays; returns a colour per ray."""
-    S = None
-    for n, kF in zip(counts, k_st_F_st):
-        factor = tuple(jnp.where(n > 1.5, x * x, jnp.where(n > 0.5, x, 1.0)) for x in kF)
-        S = factor if S is None else tuple(a * b for a, b in zip(S, factor))
-    return S
+    light, from :func:`crossing_counts` (objects, N). ``k_st_F_st`` is a colour of
+    arrays (objects, N) or (objects, 1), each object's factor (per ray, or for every
+    ray); returns a colour per ray."""
+    return tuple(_crossed_product(counts, x) for x in k_st_F_st)
+
+
+def _crossed_factors(counts: Array, x: Array) -> Array:
+    """x^counts per object and ray, for counts 0, 1 or 2."""
+    return jnp.where(counts > 1.5, x * x, jnp.where(counts > 0.5, x, 1.0))
+
+
+@jax.custom_jvp
+def _crossed_product(counts: Array, x: Array) -> Array:
+    """The product over the objects (axis 0) of x^counts, per ray.
+
+    Its JVP is written out: each ray's partial derivatives are stored once and
+    combined with tangents by a multiply-add per object; JAX's own rule for a product
+    differentiates a tree of pairwise products, per tangent and in its transpose."""
+    return jnp.prod(_crossed_factors(counts, x), axis=0)
+
+
+def _crossed_product_jvp(primals, tangents):
+    counts, x = primals
+    _, dx = tangents
+    f = _crossed_factors(counts, x)
+    S = jnp.prod(f, axis=0)
+    if isinstance(dx, SymbolicZero):
+        return S, jnp.zeros_like(S)
+    # d S / d f_o is the product of the other objects' factors: S / f_o where f_o != 0;
+    # where f_o is the only zero factor, the product of the non-zero ones; else 0
+    zero = f == 0
+    n_zero = jnp.sum(zero.astype(x.dtype), axis=0)
+    nonzero_product = jnp.prod(jnp.where(zero, 1.0, f), axis=0)
+    others = jnp.where(zero, jnp.where(n_zero < 1.5, nonzero_product, 0.0),
+                       jnp.where(n_zero < 0.5, nonzero_product, 0.0) / jnp.where(zero, 1.0, f))
+    slope = jnp.where(counts > 1.5, 2.0 * x, jnp.where(counts > 0.5, 1.0, 0.0))
+    partials = fusion_barrier(others * slope, S)
+    if all(n == 1 for n in dx.shape[1:]):
+        # one tangent per object for every ray: a product with the partials' matrix
+        # (jacfwd's batched tangents make it a matrix product)
+        return S, jnp.tensordot(dx.reshape(-1), partials, axes=1)
+    return S, jnp.sum(partials * dx, axis=0)
+
+
+_crossed_product.defjvp(_crossed_product_jvp, symbolic_zeros=True)
 
 
 @jax.custom_jvp
@@ -433,19 +495,19 @@ def _specular_factors_jvp(primals, tangents):
     return (g_r, g_t), (dg_r, dg_t)
 
 
-def local_terms(scene: Scene, prims: list[Primitive], mats: ObjectMaterials, s: Surface,
-                counts: list[tuple] | None = None, probes: dict | None = None
-                ) -> tuple[dict[str, tuple], list[tuple]]:
+def local_terms(scene: Scene, prims: Primitives, mats: ObjectMaterials, s: Surface,
+                counts: list[Array] | None = None, probes: dict | None = None
+                ) -> tuple[dict[str, tuple], list[Array]]:
     """The four local terms at each hit, summed over lights; 0 where the ray missed.
 
     Also returns each light's :func:`crossing_counts`; given as ``counts`` (from an
     earlier pass over the same rays) they are not computed again. ``probes``: as in
     :func:`surface_at`, for the shadow factor's k_st F_st."""
-    # one broadcast per object and channel: reverse mode sums each over the rays once
-    k_st_F_st = [tuple(jnp.broadcast_to(kF, s.t.shape) for kF in per_object)
-                 for per_object in material_table(mats)["k_st_F_st"]]
+    # per object (objects, 1): broadcast against the rays' counts where they are read
+    k_st_F_st = tuple(kF.reshape(-1, *(1,) * s.t.ndim)
+                      for kF in material_table(mats)["k_st_F_st"])
     if probes is not None:
-        k_st_F_st = jax.tree.map(jnp.add, k_st_F_st, list(probes["k_st_F_st"]))
+        k_st_F_st = tuple(map(jnp.add, k_st_F_st, probes["k_st_F_st"]))
     beta = s.eta_far / s.eta_near
     out = {"ambient": channels(hall.ambient, s.k_dr, as_colour(scene.ambient), s.F_dr)}
     lit = {k: [] for k in ("diffuse", "specular_reflection", "specular_transmission")}

@@ -228,19 +228,23 @@ def test_specular_factors_hand_written_jvp_equals_jax():
 def _plain_nearest_hit(prims, o, d):
     """intersect.nearest_hit as JAX would differentiate it unaided: every object's root
     and normal differentiated, then selected."""
-    from diffhall.intersect import first_root
+    from diffhall.intersect import first_roots
 
+    t_all = first_roots(prims, o, d)
     t_best = jnp.full(o.x.shape, jnp.inf)
     index = jnp.full(t_best.shape, -1)
-    for k, prim in enumerate(prims):
-        t, ok = first_root(prim, o, d)
-        closer = ok & (t < t_best)
+    for k in range(prims.n_objects):
+        t = t_all[..., k]
+        closer = t < t_best
         t_best, index = jnp.where(closer, t, t_best), jnp.where(closer, k, index)
     t = jnp.where(index >= 0, t_best, 0.0)
     P = o + d * t
     N_out = Vec3(*(jnp.zeros_like(t),) * 3)
-    for k, prim in enumerate(prims):
-        normal = safe_normalize(P - prim.center) if prim.is_sphere else prim.normal
+    for k in range(prims.n_objects):
+        if k < prims.n_spheres:
+            normal = safe_normalize(P - Vec3(*(c[k] for c in prims.center)))
+        else:
+            normal = Vec3(*(n[k - prims.n_spheres] for n in prims.normal))
         N_out = select(index == k, normal, N_out)
     return index, t, P, N_out
 
@@ -250,12 +254,11 @@ def test_nearest_hit_derivative_is_the_hit_objects_alone():
     per-ray partials) and forms the normal once: in float64 its values and both
     derivative modes equal JAX's derivative of the plain where-chain over every object,
     for rays that hit spheres from outside and inside, the plane, and nothing."""
-    from diffhall.intersect import Primitive, nearest_hit
+    from diffhall.intersect import make_primitives, nearest_hit
 
     def prims_of(g):
-        return [Primitive(True, center=Vec3.of(g["c0"]), radius=g["r0"]),
-                Primitive(True, center=Vec3.of(g["c1"]), radius=g["r1"]),
-                Primitive(False, point=Vec3.of(g["p"]), normal=safe_normalize(Vec3.of(g["n"])))]
+        return make_primitives(jnp.stack([g["c0"], g["c1"]]), jnp.stack([g["r0"], g["r1"]]),
+                               g["p"][None], g["n"][None])
 
     def outputs(hit_fn):
         def f(o, d, g):

@@ -150,6 +150,28 @@ SPECS = {
         ambient=[0.05, 0.06, 0.07, 0.08, 0.09], background=[0.1, 0.2, 0.3, 0.4, 0.5],
         medium_T=[0.95, 0.9, 0.85, 0.8, 0.75], depth=3, n_channels=5,
     ),
+    # twelve spheres, more than a handful (diffhall.intersect.FEW_OBJECTS): their
+    # values are gathered by index, not selected by a chain; glass among them casts
+    # coloured shadows through several spheres at once
+    "twelve_spheres": dict(
+        camera=dict(eye=[0.0, 3.0, 5.5], look_at=[0.0, -0.4, 0.0], fov=45.0,
+                    width=16, height=16),
+        materials={
+            "red": dict(k_dr=0.7, k_sr=0.3, n=20.0, F_dr=[0.9, 0.2, 0.1]),
+            "glass": dict(k_dr=0.05, k_sr=0.1, k_st=0.8, n=50.0, n_t=30.0, eta=1.5,
+                          F_st=[0.7, 0.9, 0.8], T=[0.9, 0.95, 0.9]),
+            "mirror": dict(k_dr=0.05, k_sr=0.9, n=200.0, F_sr=[0.9, 0.85, 0.7]),
+            "floor": dict(k_dr=0.8, k_sr=0.1, n=5.0, F_dr=CHECKER),
+        },
+        objects=[dict(type="sphere", center=[(k % 4 - 1.5) * 0.95, -0.55 + 0.1 * (k % 3),
+                                              (k // 4 - 1.0) * 0.95],
+                      radius=0.33 + 0.03 * (k % 2), material=("red", "glass", "mirror")[k % 3])
+                 for k in range(12)]
+        + [dict(type="plane", point=[0.0, -1.0, 0.0], normal=[0.0, 1.0, 0.0], material="floor")],
+        lights=[dict(position=[3.0, 5.0, 4.0, 1.0], color=[1.0, 0.95, 0.9]),
+                dict(position=[-0.3, 1.0, 0.2, 0.0], color=[0.3, 0.3, 0.4])],
+        ambient=[0.1, 0.1, 0.12], background=[0.05, 0.05, 0.1], depth=3,
+    ),
 }
 # depth 0 against the reference: tests/test_properties.py::test_depth_0_is_the_local_terms
 
