@@ -219,7 +219,7 @@ def root_record(o: Vec3, d: Vec3, C: int, spread: Array | None = None) -> dict:
 
 def nothing_to_hit(scene: Scene) -> bool:
     """Whether the scene has no object (every ray sees the background)."""
-    return not scene.spheres.material and not scene.planes.material
+    return not (scene.spheres.material or scene.planes.material or scene.triangles)
 
 
 def zeroed_slots(tree, n: int):

@@ -41,6 +41,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from . import ray_tree
+from .intersect import FEW_OBJECTS
 from .ray_tree import (
     OWN_TERMS,
     broadcast_rays,
@@ -75,10 +76,18 @@ def probe_sums(ct_probes: dict, index: Array, n_objects: int) -> dict:
     any shape, ``index`` that shape: the object each ray read, -1 for none)."""
     looked = {f: v for f, v in ct_probes.items() if f != "k_st_F_st"}
     leaves, treedef = jax.tree.flatten(looked)
-    one_hot = (index.reshape(-1, 1) == jnp.arange(n_objects)).astype(leaves[0].dtype)
-    # one product for all fields, (objects, rays) @ (rays, fields): XLA:CPU runs this
-    # orientation much faster than (fields, rays) @ (rays, objects)
-    sums = (one_hot.T @ jnp.stack([x.reshape(-1) for x in leaves], axis=1)).T
+    values = jnp.stack([x.reshape(-1) for x in leaves], axis=1)
+    index = index.reshape(-1)
+    if n_objects <= FEW_OBJECTS:
+        one_hot = (index.reshape(-1, 1) == jnp.arange(n_objects)).astype(leaves[0].dtype)
+        # one product for all fields, (objects, rays) @ (rays, fields): XLA:CPU runs
+        # this orientation much faster than (fields, rays) @ (rays, objects)
+        sums = (one_hot.T @ values).T
+    else:
+        # many objects: a sum per object by index (a one-hot matrix would have a
+        # column per object); a miss (-1) goes to a last segment, dropped
+        slot = jnp.where(index >= 0, index, n_objects).astype(jnp.int32)
+        sums = jax.ops.segment_sum(values, slot, num_segments=n_objects + 1)[:-1].T
     out = jax.tree.unflatten(treedef, list(sums))
     # each leaf (nodes, objects, rays): summed over the nodes and the rays
     out["k_st_F_st"] = tuple(x.sum(axis=tuple(i for i in range(x.ndim) if i != 1))

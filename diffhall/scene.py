@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -154,6 +155,27 @@ class Planes(eqx.Module):
     u_axis: Float[Array, "P 3"] | None = None
 
 
+class Triangles(eqx.Module):
+    """Every mesh's triangles, stacked in object order (docs/scene_file.md's meshes)."""
+
+    vertices: Float[Array, "T 3 3"]  # each triangle's corners, counter-clockwise from outside
+    normals: Float[Array, "T 3 3"]  # the shading normals at the corners, where smooth
+    material: tuple[int, ...] = eqx.field(static=True)  # material index of each triangle
+    smooth: tuple[bool, ...] = eqx.field(static=True)  # per mesh: interpolate the normals
+    counts: tuple[int, ...] = eqx.field(static=True)  # per mesh: its number of triangles
+    # per mesh: where it came from, for the scene writer (a file and its placement, as
+    # sorted (key, value) pairs; () for a mesh given as arrays)
+    sources: tuple[tuple, ...] = eqx.field(static=True, default=())
+
+    def shading_normals(self) -> Array:
+        """The normals (T, 3, 3) the hits interpolate: the corners' normals on a smooth
+        mesh, each triangle's geometric normal (from its corners) on a flat one."""
+        v = self.vertices
+        flat = jnp.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        smooth = np.repeat(np.asarray(self.smooth, bool), np.asarray(self.counts, int))
+        return jnp.where(smooth[:, None, None], self.normals, flat[:, None, :])
+
+
 class Medium(eqx.Module):
     """The space between objects."""
 
@@ -230,6 +252,7 @@ class Scene(eqx.Module):
     objects: tuple[tuple[str, int], ...] = eqx.field(static=True, default=())
     textures: tuple[Texture, ...] = ()  # the image textures materials refer to
     environment: Environment | None = None  # seen by rays that hit nothing, if given
+    triangles: Triangles | None = None  # every mesh's triangles (None: no mesh)
 
     @property
     def n_channels(self) -> int:
@@ -333,7 +356,8 @@ _STATIC_WHERE = {
     "plane.normal": lambda s: s.planes.normal,
     "plane.u_axis": lambda s: s.planes.u_axis,
 }
-OBJECT_PATH_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal", "u_axis")}
+OBJECT_PATH_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal", "u_axis"),
+                      "mesh": ()}
 
 
 def leaf_indices(scene: Scene) -> Scene:
@@ -350,9 +374,11 @@ def moves_rays(scene: Scene) -> Scene:
     refraction. The rest (coefficients, exponents, colours, lights, transmittances)
     only shade: the rays do not depend on them."""
     spec = jax.tree.map(lambda _: False, scene)
-    return eqx.tree_at(
-        lambda s: (s.cameras, s.spheres, s.planes, s.materials.eta, s.medium.eta), spec,
-        replace_fn=lambda x: jax.tree.map(lambda _: True, x))
+    def geometry(s):
+        parts = (s.cameras, s.spheres, s.planes, s.materials.eta, s.medium.eta)
+        return parts if scene.triangles is None else (*parts, s.triangles)
+
+    return eqx.tree_at(geometry, spec, replace_fn=lambda x: jax.tree.map(lambda _: True, x))
 
 
 def _camera_where(i: int, field: str):
@@ -499,6 +525,14 @@ def make_scene(
     C = int(n_channels)
     if isinstance(cameras, Camera):
         cameras = (cameras,)
+    objects = list(objects)
+    meshes = {i: _mesh(obj, f"objects.{i}") for i, obj in enumerate(objects)
+              if obj.get("type") == "mesh"}
+    # a mesh file's own materials, where the scene does not define them
+    materials = dict(materials)
+    for mesh in meshes.values():
+        for name, spec in mesh["file_materials"].items():
+            materials.setdefault(name, spec)
     names = tuple(materials)
     cols: dict[str, list] = {f: [] for f in MATERIAL_FIELDS}
     checker_size, checker, checker_box, dielectric, hall = [], [], [], [], []
@@ -565,6 +599,7 @@ def make_scene(
             ) from None
 
     sph_c, sph_r, sph_m, pl_p, pl_n, pl_u, pl_m, order = [], [], [], [], [], [], [], []
+    tri_v, tri_n, tri_m, tri_smooth, tri_counts, tri_sources = [], [], [], [], [], []
     for i, obj in enumerate(objects):
         if obj["type"] == "sphere":
             order.append(("sphere", len(sph_r)))
@@ -578,6 +613,27 @@ def make_scene(
             pl_u.append(obj.get("u_axis") if obj.get("u_axis") is not None
                         else plane_u_axis(obj["normal"]))
             pl_m.append(mat_index(obj, i))
+        elif obj["type"] == "mesh":
+            mesh = meshes[i]
+            order.append(("mesh", len(tri_counts)))
+            face_names = mesh["face_materials"]
+            used = sorted(set(face_names))
+            index = {name: mat_index({"material": name}, i) for name in used}
+            for name in used:
+                m = index[name]
+                if any(images[f][m] >= 0 for f in IMAGE_FIELDS):
+                    raise SceneError(f"objects.{i}: material {name!r} has an image texture; "
+                                     "meshes carry no texture coordinates (not supported)")
+                if cols["k_st"][m] > 0 and not mesh["closed"]:
+                    raise SceneError(f"objects.{i}: the mesh is not closed, and its material "
+                                     f"{name!r} transmits (k_st > 0): a transparent mesh must "
+                                     "enclose its inside")
+            tri_v.append(mesh["vertices"][mesh["faces"]])
+            tri_n.append(mesh["normals"][mesh["faces"]])
+            tri_m += [index[name] for name in face_names]
+            tri_smooth.append(bool(mesh["smooth"]))
+            tri_counts.append(len(mesh["faces"]))
+            tri_sources.append(mesh["source"])
         else:
             raise SceneError(f"objects.{i}.type: unknown object type {obj['type']!r}")
 
@@ -631,4 +687,85 @@ def make_scene(
         objects=tuple(order),
         textures=tuple(textures),
         environment=environment,
+        triangles=None if not tri_counts else Triangles(
+            vertices=_array(np.concatenate(tri_v).reshape(-1, 3, 3)),
+            normals=_array(np.concatenate(tri_n).reshape(-1, 3, 3)),
+            material=tuple(tri_m), smooth=tuple(tri_smooth), counts=tuple(tri_counts),
+            sources=tuple(tri_sources)),
     )
+
+
+_WARNED: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    """A mesh file's warning on stderr, once per process (docs/scene_file.md)."""
+    if message not in _WARNED:
+        _WARNED.add(message)
+        print(f"diffhall: warning: {message}", file=sys.stderr)
+
+
+MESH_FIELDS = ("file", "vertices", "faces", "normals", "material", "translate", "scale",
+               "rotate", "smooth")
+"""What a mesh object may give (docs/scene_file.md): a ``file`` (OBJ) or ``vertices``
+and ``faces`` arrays, and its placement."""
+
+
+def _mesh(obj: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """A mesh object's triangles in world space: vertices, faces, corner normals, each
+    face's material name, whether it is closed, and its file's materials."""
+    from . import mesh_file
+
+    unknown = sorted(set(obj) - {"type", *MESH_FIELDS})
+    if unknown:
+        raise SceneError(f"{where}: unknown field {unknown[0]!r} of a mesh (known: "
+                         f"{', '.join(MESH_FIELDS)})")
+    file_materials: dict[str, dict] = {}
+    if "file" in obj:
+        data = mesh_file.load_obj(obj["file"])
+        for message in data.warnings:
+            _warn_once(message)
+        vertices, faces, normals = data.vertices, data.faces, data.normals
+        names = [data.material_names[m] if m >= 0 else None for m in data.face_material]
+        file_materials = data.materials
+    elif "vertices" in obj and "faces" in obj:
+        vertices = np.asarray(obj["vertices"], dtype=float).reshape(-1, 3)
+        faces = np.asarray(obj["faces"]).reshape(-1, 3)
+        if not np.issubdtype(faces.dtype, np.integer) or faces.size == 0 or \
+                faces.min() < 0 or faces.max() >= len(vertices):
+            raise SceneError(f"{where}.faces: expected (F, 3) indices into the {len(vertices)} "
+                             "vertices")
+        normals = None if obj.get("normals") is None else \
+            np.asarray(obj["normals"], dtype=float).reshape(-1, 3)
+        names = [None] * len(faces)
+    else:
+        raise SceneError(f"{where}: a mesh needs a file (OBJ), or vertices and faces")
+    if not np.all(np.isfinite(vertices)):
+        raise SceneError(f"{where}: a vertex is not finite")
+    if "material" in obj:
+        names = [obj["material"]] * len(faces)
+    elif any(n is None for n in names):
+        raise SceneError(f"{where}.material: missing: the mesh has faces without a usemtl "
+                         "material")
+    placement = dict(translate=obj.get("translate", [0.0, 0.0, 0.0]),
+                     scale=obj.get("scale", 1.0), rotate=obj.get("rotate", [0.0, 0.0, 0.0]))
+    smooth = bool(obj.get("smooth", False))
+    if smooth and normals is None:
+        normals = mesh_file.vertex_normals(vertices, faces)
+    vertices, normals = mesh_file.transform(vertices, normals, **{
+        "translate": placement["translate"], "scale": placement["scale"],
+        "rotate_degrees": placement["rotate"]})
+    if mesh_file.reverses_winding(placement["scale"]):
+        faces = faces[:, ::-1]
+    if normals is None:
+        normals = np.zeros_like(vertices)
+    source = ()
+    if "file" in obj:
+        source = tuple(sorted({"file": str(obj["file"]), "smooth": smooth,
+                               "material": obj.get("material"),
+                               **{k: tuple(np.broadcast_to(np.asarray(v, float), (3,)).tolist())
+                                  for k, v in placement.items()}
+                               }.items()))
+    return dict(vertices=vertices, faces=np.asarray(faces, dtype=np.int64), normals=normals,
+                face_materials=names, closed=mesh_file.is_closed(faces), smooth=smooth,
+                file_materials=file_materials, source=source)

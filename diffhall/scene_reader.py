@@ -44,7 +44,8 @@ ETA_NAMES: dict[str, float] = {
 }
 """Named refractive indices that ``eta`` may be given as (docs/scene_file.md)."""
 
-OBJECT_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal", "u_axis")}
+OBJECT_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal", "u_axis"),
+                 "mesh": ("file", "translate", "scale", "rotate", "smooth")}
 REQUIRED_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal")}
 
 _TOP_KEYS = ("render", "camera", "cameras", "ambient", "medium", "lights", "materials",
@@ -552,11 +553,14 @@ class _Reader:
             path = ("objects", i)
             if not isinstance(entry, Mapping):
                 raise self.error(path, f"expected a table, got {_describe(entry)}")
-            kind = self.required(entry, path, "type", "'sphere' or 'plane'")
+            kind = self.required(entry, path, "type", "'sphere', 'plane' or 'mesh'")
             if not isinstance(kind, str) or kind not in OBJECT_FIELDS:
                 raise self.error((*path, "type"), f"unknown object type {_describe(kind)} "
-                                                  "(expected 'sphere' or 'plane')")
+                                                  "(expected 'sphere', 'plane' or 'mesh')")
             self.table(entry, path, ("type", "material", *OBJECT_FIELDS[kind]))
+            if kind == "mesh":
+                out.append(self.mesh(entry, path, materials, known))
+                continue
             material = self.required(entry, path, "material",
                                      f"the name of a [materials.NAME] table (known: {known})")
             if not isinstance(material, str) or material not in materials:
@@ -590,6 +594,41 @@ class _Reader:
                     obj["u_axis"] = u_axis
             out.append(obj)
         return out
+
+
+    def mesh(self, entry: Mapping[str, Any], path: Path_, materials: Mapping[str, Any],
+             known: str) -> dict[str, Any]:
+        """A ``type = "mesh"`` object: its OBJ file (relative to the scene's folder) and
+        placement; ``material`` may be left to the file's ``usemtl`` names."""
+        file = self.required(entry, path, "file", "the path of an OBJ file")
+        if not isinstance(file, str) or not file:
+            raise self.error((*path, "file"), f"expected the path of an OBJ file, got "
+                                              f"{_describe(file)}")
+        file = Path(os.path.abspath(Path(file) if self.folder is None else self.folder / file))
+        obj: dict[str, Any] = dict(type="mesh", file=file)
+        if "material" in entry:
+            material = entry["material"]
+            if not isinstance(material, str) or material not in materials:
+                raise self.error((*path, "material"), f"unknown material "
+                                 f"{_describe(material)} (known: {known})")
+            obj["material"] = material
+        for key in ("translate", "rotate"):
+            if key in entry:
+                obj[key] = self.vector(entry[key], (*path, key))
+        if "scale" in entry:
+            scale = entry["scale"]
+            scale = (self.vector(scale, (*path, "scale")) if _is_list(scale)
+                     else [self.number(scale, (*path, "scale"), values.LENGTH)] * 3)
+            if not all(scale):
+                raise self.error((*path, "scale"), f"{scale} has a zero factor: expected "
+                                                   "non-zero scale factors")
+            obj["scale"] = scale
+        if "smooth" in entry:
+            if not isinstance(entry["smooth"], bool):
+                raise self.error((*path, "smooth"), f"expected true or false, got "
+                                                    f"{_describe(entry['smooth'])}")
+            obj["smooth"] = entry["smooth"]
+        return obj
 
 
 def _sine(a: Any, b: Any) -> float:

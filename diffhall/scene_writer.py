@@ -185,12 +185,25 @@ def _write_toml(scene: Scene, files: dict[Any, str]) -> str:
             out.append(image(f) if f in IMAGE_FIELDS and m.image(f, i) >= 0
                        else f"{f} = {_floats(getattr(m, f)[i])}")
         out += [f"fresnel = \"{m.fresnel(i)}\"", ""]
-    for kind, k in scene.objects:
+    for i, (kind, k) in enumerate(scene.objects):
         out += ["[[objects]]", f'type = "{kind}"']
         if kind == "sphere":
             out += [f"center = {_floats(scene.spheres.center[k])}",
                     f"radius = {_float(scene.spheres.radius[k])}",
                     f"material = {_string(m.names[scene.spheres.material[k]])}"]
+        elif kind == "mesh":
+            source = dict(scene.triangles.sources[k]) if scene.triangles.sources else {}
+            if not source:
+                raise SceneError(f"objects.{i}: a mesh given as arrays (make_scene's "
+                                 "vertices and faces) has no file to name: write it as an "
+                                 "OBJ file and give that")
+            out += [f"file = {_string(source['file'])}",
+                    f"translate = {_floats(source['translate'])}",
+                    f"scale = {_floats(source['scale'])}",
+                    f"rotate = {_floats(source['rotate'])}",
+                    f"smooth = {'true' if source['smooth'] else 'false'}"]
+            if source.get("material") is not None:
+                out.append(f"material = {_string(source['material'])}")
         else:
             out += [f"point = {_floats(scene.planes.point[k])}",
                     f"normal = {_floats(scene.planes.normal[k])}",

@@ -90,34 +90,42 @@ class ObjectMaterials:
     F_sr: tuple
     F_st: tuple
     T: tuple
-    checker: list[bool]
-    dielectric: list[bool]
-    hall: list[bool]  # fresnel = "hall"
-    conductor: list[bool]  # fresnel = "conductor"
+    checker: np.ndarray  # static flags per object (bool)
+    dielectric: np.ndarray
+    hall: np.ndarray  # fresnel = "hall"
+    conductor: np.ndarray  # fresnel = "conductor"
     eta_channels: tuple  # a conductor's eta per channel
     kappa: tuple  # a conductor's extinction per channel
-    checker_box: list[bool]  # the checker is box-filtered over the footprint
-    images: dict[str, list[int]]  # per image field, each object's texture (-1: none)
-    curvature: Array  # each object's curvature seen from outside (1/radius, planes 0)
+    checker_box: np.ndarray  # the checker is box-filtered over the footprint
+    images: dict[str, np.ndarray]  # per image field, each object's texture (-1: none)
+    curvature: Array  # each object's curvature seen from outside (1/radius, flat 0)
 
 
 def object_materials(scene: Scene) -> ObjectMaterials:
     m = scene.materials
-    which = list(scene.spheres.material + scene.planes.material)
+    triangles = () if scene.triangles is None else scene.triangles.material
+    which = list(scene.spheres.material + scene.planes.material + triangles)
     # each object's material: one gather by a constant index array over the objects
     material_of = np.asarray(which, dtype=np.int32)
     per_object = lambda x: jnp.take(x, material_of, axis=0)  # noqa: E731
-    images = {f: [m.image(f, i) for i in which] for f in IMAGE_FIELDS}
+    n_materials = len(m.names)
+
+    def each_object(per_material) -> np.ndarray:
+        """A static value per material, per object."""
+        return np.asarray([per_material(k) for k in range(n_materials)])[material_of]
+
+    images = {f: each_object(lambda k, f=f: m.image(f, k)) for f in IMAGE_FIELDS}
     F_sr, F_st = per_object(m.F_sr), per_object(m.F_st)
-    for texture in sorted(set(images["F_st"]) - {-1}):
+    for texture in sorted(set(images["F_st"].tolist()) - {-1}):
         # what shadow rays crossing the object see: the image's mean colour, without
         # a derivative (docs/model.md)
         mean = jax.lax.stop_gradient(scene.textures[texture].texels.mean(axis=(0, 1)))
         uses = np.asarray(images["F_st"]) == texture
         F_st = jnp.where(uses[:, None], mean, F_st)
     radius = scene.spheres.radius
+    # planes and triangles are flat
     curvature = jnp.concatenate([safe_div(jnp.ones_like(radius), radius),
-                                 jnp.zeros(len(scene.planes.material), radius.dtype)])
+                                 jnp.zeros(len(which) - len(radius), radius.dtype)])
     return ObjectMaterials(
         k_dr=per_object(m.k_dr), k_sr=per_object(m.k_sr), k_st=per_object(m.k_st),
         n=per_object(m.n), n_t=per_object(m.n_t), eta=per_object(m.eta),
@@ -125,11 +133,12 @@ def object_materials(scene: Scene) -> ObjectMaterials:
         F_dr_a=as_colour(per_object(m.F_dr[:, 0])), F_dr_b=as_colour(per_object(m.F_dr[:, 1])),
         F_sr=as_colour(F_sr), F_st=as_colour(F_st),
         T=as_colour(per_object(m.T)),
-        checker=[m.checker[i] for i in which], dielectric=[m.dielectric[i] for i in which],
-        hall=[m.fresnel(i) == "hall" for i in which],
-        conductor=[m.fresnel(i) == "conductor" for i in which],
+        checker=each_object(lambda k: m.checker[k]),
+        dielectric=each_object(lambda k: m.dielectric[k]),
+        hall=each_object(lambda k: m.fresnel(k) == "hall"),
+        conductor=each_object(lambda k: m.fresnel(k) == "conductor"),
         eta_channels=as_colour(per_object(m.eta_channels)), kappa=as_colour(per_object(m.kappa)),
-        checker_box=[m.checker[i] and m.checker_box[i] for i in which], images=images,
+        checker_box=each_object(lambda k: m.checker[k] and m.checker_box[k]), images=images,
         curvature=curvature,
     )
 
@@ -259,8 +268,13 @@ def surface_at(scene: Scene, prims: Primitives, mats: ObjectMaterials, o: Vec3, 
     to the values looked up: zeros whose cotangents are the per-ray cotangents of those
     values."""
     h = nearest_hit(prims, o, d)
-    h.index, h.t, h.P, h.N_out = fusion_barrier(
-        (h.index.astype(h.t.dtype), h.t, h.P, h.N_out), d.x)
+    if h.N_shading is h.N_out:  # no mesh: the shading normal is the geometric one
+        h.index, h.t, h.P, h.N_out = fusion_barrier(
+            (h.index.astype(h.t.dtype), h.t, h.P, h.N_out), d.x)
+        h.N_shading = h.N_out
+    else:
+        h.index, h.t, h.P, h.N_out, h.N_shading = fusion_barrier(
+            (h.index.astype(h.t.dtype), h.t, h.P, h.N_out, h.N_shading), d.x)
     h.hit = h.index >= 0  # from the stored index, not the intersection chain again
 
     # every per-object value this node reads, gathered at once
@@ -292,8 +306,10 @@ def surface_at(scene: Scene, prims: Primitives, mats: ObjectMaterials, o: Vec3, 
                 else value + probes[field])
 
     V = -d
+    # inside or outside by the geometric normal; N is the shading normal, turned to
+    # face the ray with it
     inside = dot(h.N_out, d) > 0  # the outward normal points along d
-    N = select(inside, -h.N_out, h.N_out)
+    N = select(inside, -h.N_shading, h.N_shading)
     # misses read 0: keep their index positive so ratios stay finite
     eta_mat = jnp.where(h.hit, at("eta"), 1.0)
     eta_med = scene.medium.eta

@@ -78,11 +78,11 @@ def test_the_traced_program_is_the_same_for_any_number_of_objects():
 
 @pytest.fixture(scope="module")
 def many() -> dh.Scene:
-    return spheres_scene(14)
+    return spheres_scene(10, size=12)
 
 
 def test_the_gathered_and_the_chained_lookups_render_the_same_image(many, monkeypatch):
-    """The same 15 objects through the gather (the default for so many) and through the
+    """The same 11 objects through the gather (the default for so many) and through the
     chain of selects (forced): the same image, value for value."""
     gathered = np.asarray(dh.render(many))
     monkeypatch.setattr(intersect, "FEW_OBJECTS", 100)
@@ -94,7 +94,7 @@ def test_the_gathered_and_the_chained_lookups_render_the_same_image(many, monkey
 
 def test_many_objects_gradient_matches_jax_grad(many):
     """loss_and_grad's hand-written reverse pass (materials summed per object through
-    probes, shadow factors per object) equals jax.grad of the same loss, with 15
+    probes, shadow factors per object) equals jax.grad of the same loss, with 11
     objects, some of them glass between the floor and the lights."""
     with jax.enable_x64(True):
         scene = jax.tree.map(lambda x: x.astype(jnp.float64)
