@@ -2,12 +2,13 @@
 
 ``fn(y, args)`` takes ``y``, the unconstrained free parameters (a dict keyed by
 parameter name), and ``args = (scene, targets, theta0)``: the frozen scene, the
-target images and the start values. The solver's loop runs on the host over two
-compiled programs, its start and one step (see ``_solve``), which report each step's
-loss to the progress bar; everything static (which parameters, which cameras, the
-scene's structure) is part of the compiled programs' keys, every value is traced,
-so a second fit of a scene with the same structure and different values reuses
-them, in this process and, through the persistent cache, in the next.
+target images and the start values. The solver's loop runs on the host over three
+compiled programs: the residuals and their Jacobian at a point (``_jacobian``, the
+only one that renders), the solver's start and one step (see ``_solve``), which
+report each step's loss to the progress bar; everything static (which parameters,
+which cameras, the scene's structure) is part of the compiled programs' keys, every
+value is traced, so a second fit of a scene with the same structure and different
+values reuses them, in this process and, through the persistent cache, in the next.
 """
 
 from __future__ import annotations
@@ -83,10 +84,24 @@ class Residuals(eqx.Module):
         return self.loss.residuals(jnp.concatenate(parts)), None
 
 
+class Linearised(eqx.Module):
+    """fn(y, args) with ``args = (r, J, y_at)``: r + J (y - y_at), the residuals'
+    first-order expansion at y_at (y flattened as ``ravel_pytree`` does), which equals
+    the residuals and their Jacobian at y_at. What the solver's steps see: a step
+    evaluates its function at one point only, its state's ``y_eval``, where the host
+    has computed r and J with ``_jacobian``; so ``_step`` holds no render, and the
+    fit compiles one program with a render in it, not two."""
+
+    def __call__(self, y: Mapping[str, Array], args: tuple) -> tuple[Array, None]:
+        r, J, y_at = args
+        flat, _ = ravel_pytree(y)
+        return r + J @ (flat - y_at), None
+
+
 class _HalfSumOfSquares(eqx.Module):
     """The scalar 0.5 |r|^2 that minimisers (BFGS) see."""
 
-    residuals: Residuals
+    residuals: Residuals | Linearised
 
     def __call__(self, y, args):
         r, aux = self.residuals(y, args)
@@ -107,21 +122,26 @@ _jit = eqx.filter_jit(compiler_options=COMPILER_OPTIONS or None)
 
 # The solver loop: optimistix's own (``optimistix._iterate.iterative_solve``, which
 # ``optx.least_squares`` and ``optx.minimise`` run in a ``lax.while_loop``), here in
-# Python over two compiled programs, ``_start`` (``solver.init`` and
-# ``solver.terminate``) and ``_step`` (``solver.step`` and ``solver.terminate``).
+# Python over compiled programs: ``_jacobian`` (the residuals and their Jacobian at the
+# point the next step evaluates), ``_start`` (``solver.init`` and ``solver.terminate``)
+# and ``_step`` (``solver.step`` and ``solver.terminate``), the last two on the
+# residuals' expansion at that point (``Linearised``), which is exact there.
 # Why not call ``optx.least_squares``: a loop on the host shows progress and records
 # each step's loss and y without a host callback inside a compiled program, and JAX's
 # persistent cache stores no program that holds a callback (docs/cache.md): with one,
-# the biggest program of a fit is compiled again in every process. Each step waits
-# for the last to decide whether to go on, which costs nothing next to a step (a
-# render and its Jacobian). What is copied: the init / step / terminate sequence,
-# and the result of a loop that ran out of steps (``nonlinear_max_steps_reached``).
-# What is added: a step into non-finite values ends the solve at the last finite
-# point. The state crosses between the programs as its array leaves; the rest of it
-# (static parts) is rebuilt inside ``_step`` from a traced ``solver.init``, so every
-# step calls the same compiled ``_step``. A fit sharded over a mesh keeps the loop in
-# one program (``_solve_sharded``): its state's structure differs between the two
-# programs (closure-converted functions in it capture different constants).
+# the biggest program of a fit is compiled again in every process. Why the expansion:
+# the Jacobian is computed by one program, which the identifiability checks at the
+# start and at the solution call too, instead of by a second copy of the render and
+# its derivatives inside ``_step``. Each step waits for the last to decide whether to
+# go on, which costs nothing next to a step (a render and its Jacobian). What is
+# copied: the init / step / terminate sequence, and the result of a loop that ran out
+# of steps (``nonlinear_max_steps_reached``). What is added: a step into non-finite
+# values ends the solve at the last finite point. The state crosses between the
+# programs as its array leaves; the rest of it (static parts) is rebuilt inside
+# ``_step`` from a traced ``solver.init``, so every step calls the same compiled
+# ``_step``. A fit sharded over a mesh keeps the loop in one program
+# (``_solve_sharded``): its state's structure differs between the two programs
+# (closure-converted functions in it capture different constants).
 
 _TAGS = frozenset()
 
@@ -158,8 +178,8 @@ def _state_of(template, leaves, where: tuple[bool, ...]):
 
 @_jit
 def _start(solver, fn, y0, args):
-    """The solver state at ``y0`` (its array leaves, and which of its leaves they are)
-    and whether to stop there."""
+    """The solver state at ``y0`` (its array leaves, and which of its leaves they are),
+    whether to stop there, and the point its first step evaluates."""
     objective, options = _objective(solver, fn)
     f_struct, aux_struct = jax.eval_shape(objective, y0, args)
     state = solver.init(objective, y0, args, options, f_struct, aux_struct, _TAGS)
@@ -167,13 +187,14 @@ def _start(solver, fn, y0, args):
     # static (a tuple of bools): the state's own shapes and structures
     # (ShapeDtypeStructs in it included) are told apart from its arrays
     where = tuple(bool(eqx.is_array(x)) for x in jax.tree_util.tree_leaves(state))
-    return _state_leaves(state, where), where, terminate, result
+    return _state_leaves(state, where), where, terminate, result, state.y_eval
 
 
 @_jit
 def _step(solver, fn, y, args, leaves, where, good_y):
     """One solver step from ``y``: the new y, state leaves, whether to stop, the
-    result, the mean squared residual, and the last y with finite residuals."""
+    result, the mean squared residual, the last y with finite residuals, and the
+    point the next step evaluates."""
     objective, options = _objective(solver, fn)
     state = _state_of(_template(solver, objective, y, args, options), leaves, where)
     m = jax.eval_shape(fn, y, args)[0].shape[0]
@@ -186,7 +207,7 @@ def _step(solver, fn, y, args, leaves, where, good_y):
     # a step into non-finite residuals ends the solve; report the last finite point
     good_y = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.isfinite(loss), a, b),
                                     y, good_y)
-    return y, _state_leaves(state, where), terminate, result, loss, good_y
+    return y, _state_leaves(state, where), terminate, result, loss, good_y, state.y_eval
 
 
 _BARS: dict[int, Any] = {}
@@ -260,19 +281,52 @@ def _solve_sharded(solver, fn, y0, args, max_steps, capacity, token):
     return y, steps, terminate, result, history, y_history
 
 
-def _solve(solver, fn, y0, args, max_steps, on_step=None):
+class _Evaluation:
+    """The residuals r and their Jacobian J at a point y, and y flattened."""
+
+    def __init__(self, fn, y, args):
+        self.y = np.asarray(ravel_pytree(y)[0])
+        self.r, self.J = _jacobian(fn, y, args)
+
+    def at(self, y) -> bool:
+        return np.array_equal(np.asarray(ravel_pytree(y)[0]), self.y)
+
+    def expansion(self) -> tuple:
+        """``Linearised``'s args: the expansion at this point."""
+        return self.r, self.J, jnp.asarray(self.y, dtype=self.J.dtype)
+
+
+def _solve(solver, fn, y0, args, max_steps, on_step=None, at_y0=None):
     """Run ``solver`` from ``y0`` for at most ``max_steps`` steps; ``on_step(loss)``
-    after each. Returns (y, steps, terminate, result, losses, ys): y the last point
-    with finite residuals, losses and ys one per step."""
+    after each. ``at_y0``: the :class:`_Evaluation` at y0, if made already. Returns
+    (y, steps, terminate, result, losses, ys, evaluations, at_y): y the last point with
+    finite residuals, losses and ys one per step, the number of evaluations of the
+    residuals and their Jacobian made, and the one at y (None where y is not among
+    them, as in a fit sharded over a mesh)."""
     if fn.mesh is not None:
-        return _solve_on_mesh(solver, fn, y0, args, max_steps, on_step)
-    leaves, where, terminate, result = _start(solver, fn, y0, args)
+        return (*_solve_on_mesh(solver, fn, y0, args, max_steps, on_step), 0, None)
+    linear = Linearised()
+    made = 0
+    if at_y0 is None or not at_y0.at(y0):
+        at_y0 = _Evaluation(fn, y0, args)
+        made += 1
+    leaves, where, terminate, result, y_eval = _start(solver, linear, y0, at_y0.expansion())
     y = good_y = y0
+    at_y = at_good = at_y0
     losses, ys, steps = [], [], 0
     while (steps < max_steps and not bool(terminate)
            and bool(result == optx.RESULTS.successful)):
-        y, leaves, terminate, result, loss, good_y = _step(solver, fn, y, args, leaves,
-                                                            where, good_y)
+        if not at_y.at(y_eval):
+            at_eval = _Evaluation(fn, y_eval, args)
+            made += 1
+        else:
+            at_eval = at_y
+        y, leaves, terminate, result, loss, good_y, y_eval = _step(
+            solver, linear, y, at_eval.expansion(), leaves, where, good_y)
+        if at_eval.at(y):  # the step accepted the point it evaluated
+            at_y = at_eval
+        if np.isfinite(float(loss)):
+            at_good = at_y
         steps += 1
         losses.append(loss)
         ys.append(y)
@@ -280,7 +334,8 @@ def _solve(solver, fn, y0, args, max_steps, on_step=None):
             on_step(loss)
     if bool(result == optx.RESULTS.successful) and not bool(terminate):
         result = optx.RESULTS.nonlinear_max_steps_reached
-    return good_y, steps, bool(terminate), result, losses, ys
+    return (good_y, steps, bool(terminate), result, losses, ys, made,
+            at_good if at_good.at(good_y) else None)
 
 
 def _solve_on_mesh(solver, fn, y0, args, max_steps, on_step):
@@ -303,8 +358,13 @@ def _solve_on_mesh(solver, fn, y0, args, max_steps, on_step):
 def _jacobian(fn, y, args):
     """The residuals and their Jacobian (m, p) with respect to the flat y (forward mode)."""
     flat, unravel = ravel_pytree(y)
-    residual = lambda v: fn(unravel(v), args)[0]
-    return residual(flat), jax.jacfwd(residual)(flat)
+
+    def residual(v):
+        r = fn(unravel(v), args)[0]
+        return r, r  # the residuals once, from the primal of jacfwd's JVPs
+
+    J, r = jax.jacfwd(residual, has_aux=True)(flat)
+    return r, J
 
 
 @_jit
@@ -389,10 +449,11 @@ def fit(
     # which coordinates the images determine, from the Jacobian at the start
     fn = Residuals(params, cameras, mesh, views, loss_fn)
     y0 = _params.initial_y(scene, params, theta0)
-    _, J0 = _jacobian(fn, y0, args)
+    at_start = _Evaluation(fn, y0, args)
     renders, jacobians = renders + 1, jacobians + 1
-    start_check = identifiability(to_host(J0), _coordinate_index(params))
+    start_check = identifiability(to_host(at_start.J), _coordinate_index(params))
     if start_check.frozen:
+        at_start = None  # the residuals below are of fewer parameters
         params = _params.with_fitted(params, start_check.keep(params))
         # a parameter held whole is at its start value in ``scene`` already: leaving it
         # out of the residuals keeps their structure that of the fit without it
@@ -413,8 +474,9 @@ def fit(
                 bar.set_postfix(loss=f"{float(loss):.3e}", refresh=False)
 
         try:
-            y, steps, terminate, result, losses, ys = _solve(
-                make_solver(solver, rtol=rtol, atol=atol), fn, y0, args, max_steps, on_step)
+            y, steps, terminate, result, losses, ys, made, at_end = _solve(
+                make_solver(solver, rtol=rtol, atol=atol), fn, y0, args, max_steps, on_step,
+                at_start)
         finally:
             bar.close()
         # a step that met non-finite residuals has no loss to record
@@ -423,23 +485,26 @@ def fit(
         history = [scale * float(v) for v in losses if np.isfinite(float(v))]
         if ys:
             y_history = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ys)
-        renders, jacobians = renders + steps, jacobians + steps
+        if fn.mesh is not None:  # each step rendered and took the Jacobian itself
+            made = steps
+        renders, jacobians = renders + made, jacobians + made
         converged = terminate and bool(result == optx.RESULTS.successful)
         message = optx.RESULTS[result] or "converged"
     else:
-        y, steps, converged = y0, 0, True
+        y, steps, converged, at_end = y0, 0, True, None
         message = "nothing to fit: the images determine none of the free parameters"
 
     # uncertainty and identifiability at the solution
     index = _coordinate_index(params)
     if y:
-        residual, J = _jacobian(fn, y, args)
-        J = to_host(J)
+        if at_end is None:
+            at_end = _Evaluation(fn, y, args)
+            renders, jacobians = renders + 1, jacobians + 1
+        residual, J = at_end.r, to_host(at_end.J)
         end_check = identifiability(J, index)
-        jacobians += 1
     else:
         residual, J, end_check = fn(y, args)[0], None, Identifiability()
-    renders += 1
+        renders += 1
     residual = to_host(residual)
     if y:
         values, G = _reported(params, scene, y, theta0)

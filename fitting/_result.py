@@ -38,7 +38,7 @@ class FitResult(eqx.Module):
     message: str  # the solver's own message (optimistix's result text)
     notes: tuple[str, ...]  # the gauge of products, what was held and why
     renders: int  # renders of every target view evaluated
-    jacobians: int  # Jacobians (or gradients, for BFGS) evaluated
+    jacobians: int  # the residuals' Jacobians evaluated (each with its render)
     singular_values: tuple[float, ...]  # of the scaled Jacobian at the solution
     wall_time: float  # seconds, compiling included
     # view -> {"exposure": e, "white_balance": [...], "std_err": {...}}, the gains fitted

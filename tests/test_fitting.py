@@ -283,6 +283,39 @@ def test_dogleg_and_bfgs_fit_too(solver):
         assert result.params[path] == pytest.approx(float(value), rel=1e-2), path
 
 
+@pytest.mark.parametrize("solver", ["levenberg-marquardt", "bfgs"])
+def test_a_fit_traces_the_renderer_once(solver, monkeypatch):
+    # every solver's steps see the residuals through the one program that renders them
+    # and takes their Jacobian (fitting/_fit.py's Linearised): the render is traced,
+    # and compiled, once per fit, not again inside the solver's step
+    import sys
+
+    import jax
+
+    from diffhall import ray_tree
+
+    traces = []
+    trace_rays = ray_tree.trace_rays
+
+    def counted(*args, **kwargs):
+        traces.append(1)
+        return trace_rays(*args, **kwargs)
+
+    build, true, start, free, _ = PROBLEMS["a_plastic"]
+    target = dh.render(build(**true, width=24))
+    jax.clear_caches()  # compiled in an earlier test: traced anew here
+    monkeypatch.setattr(sys.modules["diffhall.render"], "trace_rays", counted)
+    result = fitting.fit(build(**start, width=24), target, free, solver=solver,
+                         max_steps=200, progress=False)
+    assert len(traces) == 1
+    assert result.history[-1] < 1e-3 * result.history[0]
+    # at most one Jacobian per step: the start's is the first step's (a step that
+    # evaluates the point it stands at reuses its), and the last accepted point's
+    # gives the std_err
+    assert 1 <= result.jacobians == result.renders <= result.steps
+    assert all(v is not None and v > 0 for v in result.std_err.values())
+
+
 def test_solver_messages_and_progress_bar(capsys):
     build, true, start, free, _ = PROBLEMS["a_plastic"]
     # the same compiled start and step as the recovery test: the loop over steps, and
