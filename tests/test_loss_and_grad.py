@@ -71,10 +71,13 @@ def _target(scene):
                      .set("lights.0.position", jnp.array([1.5, 3.5, 4.0, 1.0])))
 
 
-@pytest.mark.parametrize("spp", [1, 4])
-def test_every_leaf_matches_jax_grad(spp):
+def test_every_leaf_matches_jax_grad():
+    # at 4 samples per pixel, whose sample-major tiles the reverse pass must undo; at
+    # one, the tests below check parts of the scene against jax.grad, and
+    # test_fresnel_hall.py and test_fresnel_conductor.py the whole scene against
+    # central differences
     with jax.enable_x64(True), jax.debug_nans(True):
-        scene = gradient_scene().replace(spp=spp)  # 8 x 8: tiles of 48 leave padding
+        scene = gradient_scene().replace(spp=4)  # 8 x 8: tiles of 48 leave padding
         target = _target(scene)
         loss, grad = dh.loss_and_grad(scene, target, tile_size=48)
         want_loss, want_grad = _reference(scene, target, dh.squared_error, None)
