@@ -139,9 +139,8 @@ _jit = eqx.filter_jit(compiler_options=COMPILER_OPTIONS or None)
 # values ends the solve at the last finite point. The state crosses between the
 # programs as its array leaves; the rest of it (static parts) is rebuilt inside
 # ``_step`` from a traced ``solver.init``, so every step calls the same compiled
-# ``_step``. A fit sharded over a mesh keeps the loop in one program
-# (``_solve_sharded``): its state's structure differs between the two programs
-# (closure-converted functions in it capture different constants).
+# ``_step``. A fit sharded over a mesh runs the same loop: only ``_jacobian``'s render
+# is split over the devices.
 
 _TAGS = frozenset()
 
@@ -210,77 +209,6 @@ def _step(solver, fn, y, args, leaves, where, good_y):
     return y, _state_leaves(state, where), terminate, result, loss, good_y, state.y_eval
 
 
-_BARS: dict[int, Any] = {}
-"""``on_step`` of the sharded solves running, by token. The step callback is this
-module's function, not a closure, so that it is the same static argument in every fit
-and showing a bar never recompiles a solve."""
-
-
-def _on_step(token, step, loss) -> None:
-    report = _BARS.get(int(token))
-    if report is not None:
-        report(loss)
-
-
-def history_capacity(max_steps: int) -> int:
-    """The static length of the compiled loss history: a power of two >= max_steps, so
-    that max_steps itself is a traced value and changing it does not recompile."""
-    return max(128, 1 << (int(max_steps) - 1).bit_length())
-
-
-@_jit
-def _solve_sharded(solver, fn, y0, args, max_steps, capacity, token):
-    """``_solve`` for residuals sharded over a mesh: the loop in one compiled
-    ``lax.while_loop`` (optimistix's, with a host callback a step for the progress
-    bar), which JAX's cache does not store. The solver state of a sharded fit does
-    not keep its structure between two programs (``_start``, ``_step``)."""
-    objective, options = _objective(solver, fn)
-    tags = _TAGS
-    f_struct, aux_struct = jax.eval_shape(objective, y0, args)
-    m = jax.eval_shape(fn, y0, args)[0].shape[0]
-    state = solver.init(objective, y0, args, options, f_struct, aux_struct, tags)
-    terminate, result = solver.terminate(objective, y0, args, options, state, tags)
-    dynamic, static = eqx.partition(state, eqx.is_array)
-    dtype = jax.tree_util.tree_leaves(y0)[0].dtype
-    history = jnp.zeros((capacity,), dtype)
-    # y after each step (y is small: one entry per fitted coordinate)
-    y_history = jax.tree_util.tree_map(lambda a: jnp.zeros((capacity, *a.shape), a.dtype), y0)
-
-    def cond(carry):
-        _, _, step, _, terminate, result, _, _ = carry
-        return (step < max_steps) & ~terminate & (result == optx.RESULTS.successful)
-
-    def body(carry):
-        y, good_y, step, dynamic, _, _, history, y_history = carry
-        state = eqx.combine(static, dynamic)
-        y, state, _ = solver.step(objective, y, args, options, state, tags)
-        terminate, result = solver.terminate(objective, y, args, options, state, tags)
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v))
-                                    for v in jax.tree_util.tree_leaves(y)]))
-        result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
-        loss = _loss_of_state(state, m)
-        # a step into non-finite residuals ends the solve; report the last finite point
-        good_y = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.isfinite(loss), a, b),
-                                        y, good_y)
-        # always called (a no-op without a bar): showing a bar or not is one program.
-        # JAX orders callbacks on one device only; the steps are sequential anyway
-        jax.debug.callback(_on_step, token, step + 1, loss, ordered=fn.mesh is None)
-        history = history.at[step].set(loss)
-        y_history = jax.tree_util.tree_map(lambda h, a: h.at[step].set(a), y_history, y)
-        new_dynamic, _ = eqx.partition(state, eqx.is_array)
-        return y, good_y, step + 1, new_dynamic, terminate, result, history, y_history
-
-    carry = (y0, y0, jnp.array(0), dynamic, terminate, result, history, y_history)
-    _, y, steps, dynamic, terminate, result, history, y_history = jax.lax.while_loop(
-        cond, body, carry)
-    result = optx.RESULTS.where(
-        (result == optx.RESULTS.successful) & ~terminate,
-        optx.RESULTS.nonlinear_max_steps_reached,
-        result,
-    )
-    return y, steps, terminate, result, history, y_history
-
-
 class _Evaluation:
     """The residuals r and their Jacobian J at a point y, and y flattened."""
 
@@ -302,9 +230,7 @@ def _solve(solver, fn, y0, args, max_steps, on_step=None, at_y0=None):
     (y, steps, terminate, result, losses, ys, evaluations, at_y): y the last point with
     finite residuals, losses and ys one per step, the number of evaluations of the
     residuals and their Jacobian made, and the one at y (None where y is not among
-    them, as in a fit sharded over a mesh)."""
-    if fn.mesh is not None:
-        return (*_solve_on_mesh(solver, fn, y0, args, max_steps, on_step), 0, None)
+    them)."""
     linear = Linearised()
     made = 0
     if at_y0 is None or not at_y0.at(y0):
@@ -336,22 +262,6 @@ def _solve(solver, fn, y0, args, max_steps, on_step=None, at_y0=None):
         result = optx.RESULTS.nonlinear_max_steps_reached
     return (good_y, steps, bool(terminate), result, losses, ys, made,
             at_good if at_good.at(good_y) else None)
-
-
-def _solve_on_mesh(solver, fn, y0, args, max_steps, on_step):
-    token = max(_BARS, default=0) + 1
-    if on_step is not None:
-        _BARS[token] = on_step
-    try:
-        y, steps, terminate, result, hist, y_history = _solve_sharded(
-            solver, fn, y0, args, jnp.asarray(max_steps), history_capacity(max_steps),
-            jnp.asarray(token))
-    finally:
-        _BARS.pop(token, None)
-    steps = int(steps)
-    losses = list(np.asarray(hist)[:steps])
-    ys = [jax.tree_util.tree_map(lambda h, k=k: h[k], y_history) for k in range(steps)]
-    return y, steps, bool(terminate), result, losses, ys
 
 
 @_jit
@@ -485,8 +395,6 @@ def fit(
         history = [scale * float(v) for v in losses if np.isfinite(float(v))]
         if ys:
             y_history = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ys)
-        if fn.mesh is not None:  # each step rendered and took the Jacobian itself
-            made = steps
         renders, jacobians = renders + made, jacobians + made
         converged = terminate and bool(result == optx.RESULTS.successful)
         message = optx.RESULTS[result] or "converged"
