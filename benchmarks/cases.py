@@ -20,7 +20,9 @@ instead (:mod:`benchmarks.process`).
 gradient_shading and jacobian side by side in one process (:func:`run_interleaved`);
 ``python -m benchmarks.cases footprints SIZE`` times forward, gradient and jacobian
 with the checker box-filtered over the footprints and point-sampled
-(:func:`run_footprints`).
+(:func:`run_footprints`); ``python -m benchmarks.cases dispersion SIZE`` times the
+forward render of data/scenes/dispersion.toml with its glasses' indices laws of the
+wavelength and with one index each (:func:`run_dispersion`).
 """
 
 from __future__ import annotations
@@ -306,9 +308,50 @@ def run_footprints(size: int, repeats: int, scene_path: Path) -> dict:
                     for c in FOOTPRINT_CASES})
 
 
+DISPERSION_SCENE = BENCH_SCENE.parent / "dispersion.toml"
+
+
+def without_dispersion(scene):
+    """The scene with each material's index its one value at the d line (587.6 nm):
+    the same scene traced once for all channels."""
+    m = scene.materials
+    return scene.replace(materials=dataclasses.replace(m, eta_law=()))
+
+
+def run_dispersion(size: int, repeats: int) -> dict:
+    """What dispersion costs: the forward render of data/scenes/dispersion.toml (two
+    glasses whose indices are laws of the wavelength, C = 8) at width ``size`` (its
+    aspect kept, spp 1) and of the same scene with one index per glass, compiled in
+    one process and timed round-robin. ``ratio_median``: the median over rounds of
+    dispersive / scalar; ``compile_s`` each's."""
+    import jax
+
+    import diffhall as dh
+
+    scene = dh.load_scene(DISPERSION_SCENE)
+    cam = scene.cameras[0]
+    height = max(1, round(size * cam.height / cam.width))
+    scene = scene.replace(cameras=(dataclasses.replace(cam, width=size, height=height),),
+                          spp=1)
+    scenes = {"dispersive": scene, "scalar": without_dispersion(scene)}
+    jit = functools.partial(jax.jit, compiler_options=dh.COMPILER_OPTIONS or None)
+    runs, compile_s = {}, {}
+    for name, sc in scenes.items():
+        fn, args = case_function("forward", sc, jit)
+        started = time.perf_counter()
+        runs[name] = (fn.lower(*args).compile(), args)
+        compile_s[name] = time.perf_counter() - started
+    times = _round_robin(runs, repeats)
+    return dict(case="dispersion", size=size, height=height, channels=scene.n_channels,
+                repeats=repeats, compile_s=compile_s,
+                median_s={k: statistics.median(v) for k, v in times.items()},
+                ratio_median=statistics.median(
+                    a / b for a, b in zip(times["dispersive"], times["scalar"])))
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("case", choices=(*CASES, "interleaved", "footprints"))
+    p.add_argument("case", choices=(*CASES, "interleaved", "footprints", "dispersion"))
     p.add_argument("size", type=int)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--scene", type=Path, default=BENCH_SCENE)
@@ -324,6 +367,8 @@ def main(argv: list[str] | None = None) -> None:
         out = run_interleaved(a.size, a.repeats, a.scene)
     elif a.case == "footprints":
         out = run_footprints(a.size, a.repeats, a.scene)
+    elif a.case == "dispersion":
+        out = run_dispersion(a.size, a.repeats)
     else:
         out = run_case(a.case, a.size, a.repeats, a.scene, opts)
     sys.stdout.flush()

@@ -30,7 +30,11 @@ What each figure counts:
 - footprints (``--footprint-repeats``, 0 to skip): forward, gradient and jacobian of
   the scene with its checker box-filtered over the rays' footprints and with
   filter = "none", timed round-robin in one process per size, and the medians of each
-  round's ratio.
+  round's ratio;
+- dispersion (``--dispersion-repeats``, 0 to skip): the forward render of
+  data/scenes/dispersion.toml (C = 8) with its glasses' indices laws of the wavelength
+  and with one index each, timed round-robin, and the median of each round's ratio
+  (about C where every ray is traced once per channel).
 """
 
 from __future__ import annotations
@@ -92,7 +96,7 @@ def _subprocess_json(args: list[str], timeout: float) -> dict:
 
 
 def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=None,
-            interleaved_repeats=0, footprint_repeats=0) -> dict:
+            interleaved_repeats=0, footprint_repeats=0, dispersion_repeats=0) -> dict:
     results = []
 
     def keep(r):  # each finished case is on disk at once, so a long run loses nothing
@@ -143,6 +147,14 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
             ["benchmarks.cases", "footprints", str(size), "--repeats",
              str(footprint_repeats), "--scene", str(scene)], timeout))
         footprints[-1].setdefault("size", size)
+    dispersion = []
+    for size in sizes if dispersion_repeats else ():
+        print(f"  running the dispersion scene's forward render, dispersive and not, at "
+              f"width {size} ...", file=sys.stderr, flush=True)
+        dispersion.append(_subprocess_json(
+            ["benchmarks.cases", "dispersion", str(size), "--repeats",
+             str(dispersion_repeats)], timeout))
+        dispersion[-1].setdefault("size", size)
     peer_result = None
     if peer:
         peer_size = 256 if 256 in sizes else max(sizes)
@@ -151,7 +163,7 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
         peer_result = _subprocess_json(["benchmarks.mitsuba_peer", str(peer_size),
                                         str(repeats)], timeout)
     return {"results": results, "interleaved": interleaved, "footprints": footprints,
-            "peer": peer_result}
+            "dispersion": dispersion, "peer": peer_result}
 
 
 def summarise(report: dict) -> dict:
@@ -306,6 +318,20 @@ def print_table(report: dict, file=sys.stdout) -> None:
         print(f"  {r['size']}², {r['repeats']} rounds: " + ", ".join(
             f"{c} {r['median_s'][c + '_box']:.4f} / {r['median_s'][c + '_none']:.4f} "
             f"(× {r['ratio_median'][c]:.3f})" for c in r["ratio_median"]), file=file)
+    dispersion = report.get("dispersion") or []
+    if dispersion:
+        print("\nDispersion: data/scenes/dispersion.toml's forward render with its glasses' "
+              "indices laws of the wavelength and with one index each, interleaved "
+              "(median s; median of each round's ratio):", file=file)
+    for r in dispersion:
+        if "error" in r:
+            print(f"  {r['size']}: ERROR {r['error'][:60]}", file=file)
+            continue
+        print(f"  {r['size']}x{r['height']}, C = {r['channels']}, {r['repeats']} rounds: "
+              f"dispersive {r['median_s']['dispersive']:.4f}, one index "
+              f"{r['median_s']['scalar']:.4f} (× {r['ratio_median']:.2f}); compile "
+              f"{r['compile_s']['dispersive']:.1f} s / {r['compile_s']['scalar']:.1f} s",
+              file=file)
     peer = report.get("peer")
     print("", file=file)
     if peer is None:
@@ -354,6 +380,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--footprint-repeats", type=int, default=7,
                    help="rounds of forward, gradient and jacobian with the checker "
                         "box-filtered and point-sampled, side by side per size (0: don't)")
+    p.add_argument("--dispersion-repeats", type=int, default=5,
+                   help="rounds of the dispersion scene's forward render, dispersive and "
+                        "with one index per glass, side by side per size (0: don't)")
     p.add_argument("--timeout", type=float, default=1800, help="seconds per case")
     a = p.parse_args(argv)
     sizes = [int(s) for s in a.sizes.split(",") if s]
@@ -365,7 +394,8 @@ def main(argv: list[str] | None = None) -> int:
     a.out.parent.mkdir(parents=True, exist_ok=True)
     report = run_all(sizes, cases, a.repeats, a.scene, not a.no_peer, a.legacy_size,
                      a.timeout, partial=a.out, interleaved_repeats=a.interleaved_repeats,
-                     footprint_repeats=a.footprint_repeats)
+                     footprint_repeats=a.footprint_repeats,
+                     dispersion_repeats=a.dispersion_repeats)
     report = summarise(report)
     report["machine"] = dict(platform=platform.platform(), python=platform.python_version(),
                              cpus=os.cpu_count(), load_average=os.getloadavg())

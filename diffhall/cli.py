@@ -171,7 +171,10 @@ def render_command(args: argparse.Namespace) -> int:
         scene = scene.replace(spp=args.spp)
     if args.depth is not None:
         scene = scene.replace(depth=args.depth)
-    output = check_image_path(args.output, scene.n_channels, what="-o", inputs=inputs)
+    # a spectrum of more than three channels is written to a PNG as sRGB
+    wavelengths = None if scene.wavelengths is None else scene.wavelengths.tolist()
+    output = check_image_path(args.output, scene.n_channels, what="-o", inputs=inputs,
+                              wavelengths=wavelengths)
     limits.check_render(scene, index, force=args.force)
 
     progress = _progress(camera.width, camera.height) if sys.stderr.isatty() else None
@@ -179,7 +182,7 @@ def render_command(args: argparse.Namespace) -> int:
     if not sharding.is_writer():
         return 0
     limits.check_rendered(image, scene)
-    save_image(output, image)
+    save_image(output, image, wavelengths=wavelengths)
     if sys.stderr.isatty():
         print(f"wrote {output} ({camera.width}x{camera.height}, C = {scene.n_channels})",
               file=sys.stderr)

@@ -1,6 +1,7 @@
 """Images on disk, chosen by extension (docs/cli.md).
 
-- ``.png``: sRGB-encoded, clamped to [0, 1], 8-bit; 1 channel (grey) or 3 (RGB).
+- ``.png``: sRGB-encoded, clamped to [0, 1], 8-bit; 1 channel (grey) or 3 (RGB), or
+  a spectrum of more channels at given wavelengths, converted to sRGB.
   Loading reads 8- and 16-bit PNGs (grey, RGB, with an opaque alpha) and decodes
   sRGB back to linear radiance.
 - ``.jpg`` / ``.jpeg`` (loading only): 8-bit grey or RGB, sRGB-encoded.
@@ -81,17 +82,20 @@ def _as_hwc(image: Any, path: Path) -> np.ndarray:
 
 
 def check_image_path(path: str | os.PathLike, n_channels: int | None = None, *,
-                     what: str = "", inputs: Iterable[tuple[str, Any]] = ()) -> Path:
+                     what: str = "", inputs: Iterable[tuple[str, Any]] = (),
+                     wavelengths: ArrayLike | None = None) -> Path:
     """Check, before any work, that an image can be saved at ``path``.
 
     Refuses (with :class:`~diffhall.InputError`) an unknown extension, a PNG for an
-    image of C other than 1 or 3, and whatever :func:`diffhall.outputs.check_outputs`
+    image of C other than 1 or 3 without ``wavelengths`` (with them, a spectrum the PNG
+    holds as sRGB: :func:`save_image`), and whatever :func:`diffhall.outputs.check_outputs`
     refuses (``inputs``, ``(what, path)`` pairs, are the run's inputs; ``what`` names
     the option the path came from).
     """
     path = Path(path)
     ext = _extension(path)
-    if ext == ".png" and n_channels is not None and n_channels not in (1, 3):
+    if ext == ".png" and n_channels is not None and n_channels not in (1, 3) and \
+            wavelengths is None:
         raise InputError(_png_channels_message(path, n_channels))
     (checked,) = check_outputs([(what, path)], inputs)
     return checked
@@ -105,11 +109,20 @@ def _png_channels_message(path: Path, C: int) -> str:
 # --------------------------------------------------------------------------- saving
 
 
-def save_image(path: str | os.PathLike, image: Float[ArrayLike, "H W *C"]) -> None:
-    """Write a linear image (H, W, C) or (H, W) to ``path``, by extension (see module doc)."""
+def save_image(path: str | os.PathLike, image: Float[ArrayLike, "H W *C"], *,
+               wavelengths: ArrayLike | None = None) -> None:
+    """Write a linear image (H, W, C) or (H, W) to ``path``, by extension (see module doc).
+
+    ``wavelengths`` (nm, one per channel): the image is a spectrum; a PNG of C > 3
+    channels then holds it converted to sRGB (:func:`diffhall.spectra.spectrum_to_srgb`),
+    an EXR or NPY every channel."""
     path = Path(path)
     ext = _extension(path)
     img = _as_hwc(image, path)
+    if ext == ".png" and wavelengths is not None and img.shape[-1] > 3:
+        from .spectra import spectrum_to_srgb
+
+        img = spectrum_to_srgb(np.nan_to_num(img, nan=0.0), np.asarray(wavelengths, float))
     if ext == ".png":
         atomic_write(path, _png_bytes(img, path))
     elif ext == ".npy":

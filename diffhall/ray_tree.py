@@ -23,6 +23,7 @@ colours tuples of C arrays — so XLA fuses each step into a few loops over the 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -31,6 +32,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import hall, textures
+from .dispersion import channel_indices
 from .fusion_barrier import fusion_barrier
 from .intersect import primitives
 from .scene import Scene
@@ -267,6 +269,8 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True,
     depth.
     """
     o, d = broadcast_rays(o, d)
+    if scene.dispersive:
+        return _trace_channels(scene, o, d, split, spread)
     shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
     zero = jnp.zeros(shape, dtype)
     root = root_record(o, d, C, spread)
@@ -312,3 +316,29 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True,
     if not split:
         return {"image": terms[0]}
     return dict(zip((*TERMS, "background"), terms))
+
+
+def with_indices(scene: Scene, eta: Array) -> Scene:
+    """The scene with every material's index of refraction ``eta`` (M,), the same in
+    every channel: what one channel of a dispersive scene is traced in."""
+    materials = dataclasses.replace(scene.materials, eta=eta, eta_law=())
+    return dataclasses.replace(scene, materials=materials)
+
+
+def _trace_channels(scene: Scene, o: Vec3, d: Vec3, split: bool, spread: Array | None
+                    ) -> dict[str, tuple]:
+    """:func:`trace_rays` of a dispersive scene: each channel c is the channel c of the
+    tree traced with every material's index at c (:func:`diffhall.dispersion.
+    channel_indices`), so its transmitted rays follow their own directions and H', R
+    and TIR are the channel's own. The channels are traced one after another by one
+    ``lax.map``: the program holds the tree once."""
+    indices = channel_indices(scene.materials, scene.channel_wavelengths())
+
+    def one_channel(c):
+        eta = jax.lax.dynamic_index_in_dim(indices, c, axis=1, keepdims=False)
+        terms = trace_rays(with_indices(scene, eta), o, d, split, spread)
+        return {k: jax.lax.dynamic_index_in_dim(jnp.stack(v), c, keepdims=False)
+                for k, v in terms.items()}
+
+    out = jax.lax.map(one_channel, jnp.arange(scene.n_channels))
+    return {k: tuple(v[c] for c in range(scene.n_channels)) for k, v in out.items()}

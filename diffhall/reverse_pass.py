@@ -141,7 +141,9 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True,
     o, d = broadcast_rays(o, d)
     shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
     root = root_record(o, d, C, spread)
-    if nothing_to_hit(scene):
+    if nothing_to_hit(scene) or scene.dispersive:
+        # a dispersive scene traces its channels one by one (ray_tree._trace_channels):
+        # JAX's own reverse mode of that
         image, pullback = jax.vjp(
             lambda p, o, d, spread: trace_rays(build(p), o, d, split=False,
                                                spread=spread)["image"],

@@ -23,7 +23,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import cache
-from .metals import METALS
+from .dispersion import DISPERSIVE_LAWS, law_values
+from .metals import METALS, RGB_WAVELENGTHS_NM
+from .spectra import check_wavelengths
 from .textures import default_u_axis as plane_u_axis
 from .values import check_value
 
@@ -115,6 +117,22 @@ class Materials(eqx.Module):
     F_dr_image: tuple[int, ...] = eqx.field(static=True, default=())
     F_sr_image: tuple[int, ...] = eqx.field(static=True, default=())
     F_st_image: tuple[int, ...] = eqx.field(static=True, default=())
+    # per material, the form of its eta (diffhall.dispersion.ETA_LAWS): "scalar" is eta,
+    # "colour" eta_channels, "abbe" n_d and abbe, "sellmeier" sellmeier_B and sellmeier_C
+    eta_law: tuple[str, ...] = eqx.field(static=True, default=())
+    n_d: Float[Array, " M"] | None = None  # eta's index at the d line (587.6 nm), "abbe" law
+    abbe: Float[Array, " M"] | None = None  # the Abbe number (n_d - 1) / (n_F - n_C)
+    sellmeier_B: Float[Array, "M 3"] | None = None  # the Sellmeier law's B_i
+    sellmeier_C: Float[Array, "M 3"] | None = None  # the Sellmeier law's C_i (µm²)
+
+    def law(self, m: int) -> str:
+        """Material m's form of eta (:data:`diffhall.dispersion.ETA_LAWS`)."""
+        return self.eta_law[m] if m < len(self.eta_law) else "scalar"
+
+    @property
+    def dispersive(self) -> bool:
+        """Whether some material's index of refraction may differ between channels."""
+        return any(law in DISPERSIVE_LAWS for law in self.eta_law)
 
     def image(self, field: str, m: int) -> int:
         """The index in ``Scene.textures`` of material m's image for ``field``, or -1."""
@@ -194,17 +212,13 @@ FRESNEL_MODES = ("constant", "dielectric", "hall", "conductor")
 """A material's ``fresnel`` modes (docs/model.md)."""
 
 
-def conductor_index(spec: Mapping[str, Any], C: int, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """(eta, kappa) per channel of a material of ``fresnel = "conductor"`` (for other
-    modes: eta's value in every channel, kappa 0): ``eta`` a colour or a named metal
-    (:data:`diffhall.metals.METALS`, which sets kappa too), ``kappa`` a colour."""
+def conductor_index(spec: Mapping[str, Any], C: int, name: str,
+                    wavelengths: Sequence[float] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(eta, kappa) per channel of a material of ``fresnel = "conductor"``: ``eta`` a
+    colour or a named metal (:data:`diffhall.metals.METALS`, which sets kappa too, at
+    :data:`diffhall.metals.RGB_WAVELENGTHS_NM`), ``kappa`` a colour."""
     eta = spec.get("eta", 1.0)
-    if spec.get("fresnel") != "conductor":
-        if "kappa" in spec:
-            raise SceneError(f"materials.{name}.kappa: only a conductor "
-                             "(fresnel = \"conductor\") has kappa")
-        value = float(eta) if not isinstance(eta, str) else 1.0
-        return np.full(C, value), np.zeros(C)
     if float(spec.get("k_st", 0.0)) != 0.0:
         raise SceneError(f"materials.{name}.k_st: a conductor transmits nothing: "
                          f"expected 0, got {spec['k_st']}")
@@ -212,9 +226,13 @@ def conductor_index(spec: Mapping[str, Any], C: int, name: str) -> tuple[np.ndar
         if eta not in METALS:
             raise SceneError(f"materials.{name}.eta: unknown metal {eta!r} (known: "
                              f"{', '.join(METALS)})")
-        if C != 3:
+        if C != 3 or (wavelengths is not None and tuple(wavelengths) != RGB_WAVELENGTHS_NM):
             raise SceneError(f"materials.{name}.eta: the named metals are known at three "
-                             f"channels (R, G, B), the scene has {C}")
+                             f"channels, R, G, B at {', '.join(map(str, RGB_WAVELENGTHS_NM))} "
+                             f"nm; the scene's channels are {C}"
+                             + ("" if wavelengths is None else
+                                f" at {', '.join(map(str, wavelengths))} nm")
+                             + ": give eta and kappa as colours")
         if "kappa" in spec:
             raise SceneError(f"materials.{name}.kappa: the metal {eta!r} sets it")
         n, k = METALS[eta]
@@ -253,6 +271,24 @@ class Scene(eqx.Module):
     textures: tuple[Texture, ...] = ()  # the image textures materials refer to
     environment: Environment | None = None  # seen by rays that hit nothing, if given
     triangles: Triangles | None = None  # every mesh's triangles (None: no mesh)
+    # the wavelength (nm) each channel stands for, where the scene gives them
+    wavelengths: Float[Array, " C"] | None = None
+
+    @property
+    def dispersive(self) -> bool:
+        """Whether some material's index differs between channels: each channel is
+        then traced with its own index (docs/model.md's dispersion)."""
+        return self.materials.dispersive
+
+    def channel_wavelengths(self) -> Array:
+        """The wavelength (nm) of each channel: the scene's ``wavelengths``, or for
+        three channels without them R, G, B's :data:`diffhall.metals.RGB_WAVELENGTHS_NM`."""
+        if self.wavelengths is not None:
+            return self.wavelengths
+        if self.n_channels != 3:
+            raise SceneError(f"the scene's {self.n_channels} channels have no wavelengths "
+                             "([render] wavelengths)")
+        return jnp.asarray(RGB_WAVELENGTHS_NM, self.ambient.dtype)
 
     @property
     def n_channels(self) -> int:
@@ -332,6 +368,11 @@ class Scene(eqx.Module):
             out += [f"materials.{name}.{f}" for f in MATERIAL_FIELDS]
             if self.materials.fresnel(m) == "conductor":
                 out.append(f"materials.{name}.kappa")
+            law = self.materials.law(m)
+            if law in _LAW_NAMES:
+                out.remove(f"materials.{name}.eta")
+                out += [f"materials.{name}.eta.{'.'.join(k)}" for k, (lw, _) in
+                        _LAW_LEAVES.items() if lw == law]
         for i in range(self.lights.color.shape[0]):
             out += [f"lights.{i}.color", f"lights.{i}.position"]
         out += ["ambient.color", "medium.eta", "medium.T", "background"]
@@ -375,7 +416,11 @@ def moves_rays(scene: Scene) -> Scene:
     only shade: the rays do not depend on them."""
     spec = jax.tree.map(lambda _: False, scene)
     def geometry(s):
-        parts = (s.cameras, s.spheres, s.planes, s.materials.eta, s.medium.eta)
+        # a dispersive scene's indices per channel (docs/model.md's dispersion)
+        laws = (s.materials.eta_channels, s.materials.n_d, s.materials.abbe,
+                s.materials.sellmeier_B, s.materials.sellmeier_C, s.wavelengths)
+        parts = (s.cameras, s.spheres, s.planes, s.materials.eta, s.medium.eta,
+                 *(x for x in laws if x is not None and scene.dispersive))
         return parts if scene.triangles is None else (*parts, s.triangles)
 
     return eqx.tree_at(geometry, spec, replace_fn=lambda x: jax.tree.map(lambda _: True, x))
@@ -389,8 +434,17 @@ def _locate(scene: Scene, path: str):
     """(where, index): ``where(scene)[index]`` is the value at ``path``."""
     parts = path.split(".")
     head = parts[0]
+    if head == "materials" and len(parts) > 3 and parts[2] == "eta":
+        return _law_location(scene, path, parts)
     if head == "materials" and len(parts) == 3:
         name, field = parts[1], parts[2]
+        law = scene.materials.law(scene.materials.index(name)) if field == "eta" else ""
+        if law in ("abbe", "sellmeier"):
+            fields = ("n_d, .abbe" if law == "abbe" else "sellmeier.B, .sellmeier.C")
+            raise SceneError(f"{path}: the index is a law of the wavelength ({law}): its "
+                             f"parameters are {path}.{fields}")
+        if law == "colour":  # one index per channel
+            return (lambda s: s.materials.eta_channels), (scene.materials.index(name),)
         if field == "kappa" or (field == "eta" and scene.materials.fresnel(
                 scene.materials.index(name)) == "conductor"):
             m = scene.materials.index(name)
@@ -435,6 +489,30 @@ def _locate(scene: Scene, path: str):
         "lights.I.position, ambient.color, medium.eta, medium.T, background, "
         "objects.I.FIELD or cameras.NAME.FIELD"
     )
+
+
+_LAW_LEAVES = {("n_d",): ("abbe", "n_d"), ("abbe",): ("abbe", "abbe"),
+               ("sellmeier", "B"): ("sellmeier", "sellmeier_B"),
+               ("sellmeier", "C"): ("sellmeier", "sellmeier_C")}
+"""The paths under ``materials.NAME.eta`` of a law's parameters: (law, leaf)."""
+
+
+def _law_location(scene: Scene, path: str, parts: list[str]):
+    """(where, index) of a law's parameter, ``materials.NAME.eta.n_d`` and the like."""
+    m = scene.materials.index(parts[1])
+    law = scene.materials.law(m)
+    known = _LAW_LEAVES.get(tuple(parts[3:]))
+    if known is None or known[0] != law:
+        have = {"abbe": "eta.n_d and eta.abbe", "sellmeier": "eta.sellmeier.B and "
+                "eta.sellmeier.C"}.get(law, "eta")
+        what = f"a {law} law" if law in _LAW_NAMES else "not a law of the wavelength"
+        raise SceneError(f"{path}: unknown parameter path: the index of material "
+                         f"{parts[1]!r} is {what}; its paths are materials.{parts[1]}.{have}")
+    leaf = known[1]
+    return (lambda s: getattr(s.materials, leaf)), (m,)
+
+
+_LAW_NAMES = ("abbe", "sellmeier")
 
 
 def _parse_index(path: str, text: str, count: int) -> int:
@@ -508,7 +586,8 @@ def make_scene(
     medium_T: Any = 1.0,
     depth: int = 3,
     spp: int = 1,
-    n_channels: int = 3,
+    n_channels: int | None = None,
+    wavelengths: Sequence[float] | None = None,
 ) -> Scene:
     """Build a :class:`Scene` in Python, without a file.
 
@@ -518,11 +597,17 @@ def make_scene(
     ``fresnel`` is one of :data:`FRESNEL_MODES`). ``objects`` are dicts with
     ``type`` ``"sphere"`` (``center``, ``radius``) or ``"plane"`` (``point``, ``normal``,
     optional ``u_axis``) and ``material``. ``lights`` are dicts with ``position``
-    (x, y, z, w) and ``color``. Colours may be scalars, broadcast to ``n_channels``;
-    ``background`` may be ``{"image": PATH or texels, "rotate": degrees}``, an
-    environment map.
+    (x, y, z, w) and ``color``. Colours may be scalars, broadcast to ``n_channels``
+    (default: one per wavelength, else 3); ``background`` may be ``{"image": PATH or
+    texels, "rotate": degrees}``, an environment map. ``wavelengths`` (nm, one per
+    channel; for three channels R, G, B at :data:`diffhall.metals.RGB_WAVELENGTHS_NM`
+    when not given) are where laws of the wavelength are evaluated. A material's
+    ``eta`` may be a number, a colour (one index per channel), ``{"n_d": ..., "abbe":
+    ...}``, ``{"sellmeier": {"B": [3], "C": [3]}}`` or a name of
+    :data:`diffhall.dispersion.GLASSES` (docs/model.md's dispersion).
     """
-    C = int(n_channels)
+    C = int(n_channels) if n_channels is not None else \
+        len(wavelengths) if wavelengths is not None else 3
     if isinstance(cameras, Camera):
         cameras = (cameras,)
     objects = list(objects)
@@ -536,7 +621,12 @@ def make_scene(
     names = tuple(materials)
     cols: dict[str, list] = {f: [] for f in MATERIAL_FIELDS}
     checker_size, checker, checker_box, dielectric, hall = [], [], [], [], []
-    conductor, eta_channels, kappa = [], [], []
+    conductor, eta_channels, kappa, laws = [], [], [], []
+    if wavelengths is not None:
+        try:
+            wavelengths = check_wavelengths(wavelengths, C)
+        except ValueError as err:
+            raise SceneError(f"render.wavelengths: {err}") from None
     textures: list[Texture] = []
     images: dict[str, list[int]] = {f: [] for f in IMAGE_FIELDS}
 
@@ -555,8 +645,9 @@ def make_scene(
     for name in names:
         spec = {**MATERIAL_DEFAULTS, **materials[name]}
         for f in MATERIAL_SCALARS:
-            if f == "eta" and spec.get("fresnel") == "conductor":
-                cols[f].append(1.0)  # unused: a conductor transmits nothing
+            if f == "eta":
+                # a conductor's is unused (it transmits nothing); a law's: set below
+                cols[f].append(1.0)
                 continue
             cols[f].append(float(spec[f]))
         f_dr = spec["F_dr"]
@@ -586,9 +677,22 @@ def make_scene(
         dielectric.append(mode == "dielectric")
         hall.append(mode == "hall")
         conductor.append(mode == "conductor")
-        n_c, k_c = conductor_index(spec, C, name)
+        if mode == "conductor":
+            n_c, k_c = conductor_index(spec, C, name, wavelengths)
+            law = dict(eta_law="scalar")
+        else:
+            if "kappa" in spec:
+                raise SceneError(f"materials.{name}.kappa: only a conductor "
+                                 "(fresnel = \"conductor\") has kappa")
+            try:
+                law = law_values(spec["eta"], C, f"materials.{name}.eta")
+            except ValueError as err:
+                raise SceneError(f"materials.{name}.eta: {err}") from None
+            cols["eta"][-1] = law["eta"]
+            n_c, k_c = law["eta_channels"], np.zeros(C)
         eta_channels.append(n_c)
         kappa.append(k_c)
+        laws.append(law)
 
     def mat_index(obj, i):
         try:
@@ -637,6 +741,23 @@ def make_scene(
         else:
             raise SceneError(f"objects.{i}.type: unknown object type {obj['type']!r}")
 
+    law_names = tuple(law["eta_law"] for law in laws)
+    if wavelengths is None and C != 3 and any(law in ("abbe", "sellmeier") for law in law_names):
+        m = next(i for i, law in enumerate(law_names) if law in ("abbe", "sellmeier"))
+        raise SceneError(f"materials.{names[m]}.eta: a law of the wavelength needs the "
+                         f"channels' wavelengths: give [render] wavelengths ({C} of them)")
+    uses_laws = any(law in ("abbe", "sellmeier") for law in law_names)
+
+    placeholders = dict(n_d=1.0, abbe=1.0, sellmeier_B=np.zeros(3), sellmeier_C=np.zeros(3))
+
+    def law_leaf(field: str, shape: tuple) -> Array | None:
+        """A law's field for every material (placeholders where unused), if any law has
+        one."""
+        if not uses_laws:
+            return None
+        return _array(np.asarray([law.get(field, placeholders[field]) for law in laws],
+                                 dtype=float).reshape(-1, *shape))
+
     environment = None
     if isinstance(background, dict):
         env = _texture({**background, "size": 1.0}, C, "render.background")
@@ -666,6 +787,9 @@ def make_scene(
             kappa=_array(np.asarray(kappa, dtype=float).reshape(M, C)),
             checker_box=tuple(checker_box),
             **{f"{f}_image": tuple(images[f]) for f in IMAGE_FIELDS},
+            eta_law=law_names if any(law != "scalar" for law in law_names) else (),
+            n_d=law_leaf("n_d", ()), abbe=law_leaf("abbe", ()),
+            sellmeier_B=law_leaf("sellmeier_B", (3,)), sellmeier_C=law_leaf("sellmeier_C", (3,)),
         ),
         spheres=Spheres(
             center=_array(np.asarray(sph_c, dtype=float).reshape(-1, 3)),
@@ -692,6 +816,7 @@ def make_scene(
             normals=_array(np.concatenate(tri_n).reshape(-1, 3, 3)),
             material=tuple(tri_m), smooth=tuple(tri_smooth), counts=tuple(tri_counts),
             sources=tuple(tri_sources)),
+        wavelengths=None if wavelengths is None else _array(np.asarray(wavelengths, float)),
     )
 
 

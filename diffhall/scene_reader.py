@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import values
+from .dispersion import GLASSES
 from .scene import (
     CHECKER_FILTERS,
     FRESNEL_MODES,
@@ -30,6 +31,7 @@ from .scene import (
     make_camera,
     make_scene,
 )
+from .spectra import check_wavelengths
 from .textures import u_axis_is_valid
 from .values import Rule, describe
 
@@ -276,15 +278,7 @@ class _Reader:
         if not _is_list(value) or not value:
             raise self.error(path, f"expected a colour (a list of numbers >= 0), "
                                    f"got {_describe(value)}")
-        key = ".".join(str(p) for p in path)
-        if self.C is None:
-            self.C, self.C_from = len(value), key
-        elif len(value) != self.C:
-            raise self.error(
-                path,
-                f"expected a colour of length {self.C} (every colour in a scene has the "
-                f"length of the first one, {self.C_from}), got length {len(value)}",
-            )
+        self.length(value, path, "a colour")
         if len(value) > 16 and all(map(_is_number, value)):
             # a spectrum of many channels: checked at once, one at a time only to word
             # the message for the first refused
@@ -307,6 +301,64 @@ class _Reader:
         return self.number(value, path, Rule(f"a number > 0 or one of: {names}", low=0.0,
                                              low_open=True))
 
+    def wavelengths(self, value: Any, path: Path_) -> list[float]:
+        """[render] wavelengths: one per channel, which they set the number of."""
+        if not _is_list(value) or not value or not all(map(_is_number, value)):
+            raise self.error(path, f"expected a list of wavelengths in nm, one per channel, "
+                                   f"got {_describe(value)}")
+        self.C, self.C_from = len(value), ".".join(map(str, path))
+        try:
+            return list(check_wavelengths(value, len(value)))
+        except ValueError as err:
+            raise self.error(path, str(err)) from None
+
+    def length(self, value: list, path: Path_, what: str) -> None:
+        """A list of one value per channel: it sets C, or has the length C has."""
+        key = ".".join(str(p) for p in path)
+        if self.C is None:
+            self.C, self.C_from = len(value), key
+        elif len(value) != self.C:
+            raise self.error(
+                path,
+                f"expected {what} of length {self.C} (every colour in a scene has the "
+                f"length of the first one, {self.C_from}), got length {len(value)}",
+            )
+
+    def material_eta(self, value: Any, path: Path_) -> Any:
+        """A material's eta: a number or name (:meth:`eta`), a colour of indices, a
+        named glass, ``{ n_d, abbe }`` or ``{ sellmeier = { B, C } }``."""
+        if isinstance(value, str) and value in GLASSES:
+            return value
+        if _is_list(value) and value:
+            self.length(value, path, "a colour of indices")
+            return [self.eta(v, (*path, i)) for i, v in enumerate(value)]
+        if isinstance(value, Mapping):
+            law = ("a law { n_d = ..., abbe = ... } or { sellmeier = { B = [3 numbers], "
+                   "C = [3 numbers] } }")
+            if set(value) == {"n_d", "abbe"}:
+                return {k: self.number(value[k], (*path, k), Rule("a number > 0", low=0.0,
+                                                                  low_open=True))
+                        for k in ("n_d", "abbe")}
+            if set(value) == {"sellmeier"}:
+                table = self.table(value["sellmeier"], (*path, "sellmeier"), ("B", "C"))
+                out = {}
+                for k in ("B", "C"):
+                    coefficients = self.required(table, (*path, "sellmeier"), k,
+                                                 "a list of 3 numbers >= 0")
+                    if not _is_list(coefficients) or len(coefficients) != 3:
+                        raise self.error((*path, "sellmeier", k), "expected a list of 3 "
+                                         f"numbers >= 0, got {_describe(coefficients)}")
+                    out[k] = [self.number(c, (*path, "sellmeier", k, i), values.CHANNEL)
+                              for i, c in enumerate(coefficients)]
+                return {"sellmeier": out}
+            raise self.error(path, f"expected {law}, got keys "
+                                   f"{', '.join(map(str, value)) or 'none'}")
+        if isinstance(value, str) and value not in ETA_NAMES:
+            names = ", ".join((*ETA_NAMES, *GLASSES))
+            raise self.error(path, f"unknown refractive index name {value!r} (expected a "
+                                   f"number > 0, a colour, a law or one of: {names})")
+        return self.eta(value, path)
+
     def name(self, value: Any, path: Path_, what: str, *, digits: bool = True) -> str:
         if not isinstance(value, str) or not value:
             raise self.error(path, f"expected {what} (a non-empty string), "
@@ -321,7 +373,11 @@ class _Reader:
 
     def scene(self, data: Mapping[str, Any]) -> Scene:
         data = self.table(data, (), _TOP_KEYS)
-        render = self.table(data.get("render", {}), ("render",), ("depth", "spp", "background"))
+        render = self.table(data.get("render", {}), ("render",),
+                            ("depth", "spp", "background", "wavelengths"))
+        wavelengths = None
+        if "wavelengths" in render:
+            wavelengths = self.wavelengths(render["wavelengths"], ("render", "wavelengths"))
         depth = self.integer(render.get("depth", 3), ("render", "depth"), low=0)
         spp = self.integer(render.get("spp", 1), ("render", "spp"), low=1)
         if math.isqrt(spp) ** 2 != spp:
@@ -351,7 +407,7 @@ class _Reader:
                 cameras=cameras, materials=materials, objects=objects, lights=lights,
                 ambient=ambient, background=background, medium_eta=medium_eta,
                 medium_T=medium_T, depth=depth, spp=spp,
-                n_channels=self.C if self.C is not None else 3,
+                n_channels=self.C if self.C is not None else 3, wavelengths=wavelengths,
             )
         except SceneError as err:  # checked above; kept so nothing escapes unnamed
             raise SceneError(f"{self.filename}: {err}") from None
@@ -452,7 +508,7 @@ class _Reader:
                 mat["eta"] = value if isinstance(value, str) else self.colour(value,
                                                                               (*path, "eta"))
             elif "eta" in spec:
-                mat["eta"] = self.eta(spec["eta"], (*path, "eta"))
+                mat["eta"] = self.material_eta(spec["eta"], (*path, "eta"))
             if "kappa" in spec:
                 mat["kappa"] = self.colour(spec["kappa"], (*path, "kappa"))
             if "F_dr" in spec:

@@ -24,6 +24,17 @@ def dumps_scene(scene: Scene) -> str:
     return _write_toml(scene, _image_files(scene, None))
 
 
+def _eta_law(m, i: int) -> str:
+    """Material i's eta written as its law (diffhall.dispersion)."""
+    law = m.law(i)
+    if law == "colour":
+        return _floats(m.eta_channels[i])
+    if law == "abbe":
+        return f"{{ n_d = {_float(m.n_d[i])}, abbe = {_float(m.abbe[i])} }}"
+    return (f"{{ sellmeier = {{ B = {_floats(m.sellmeier_B[i])}, "
+            f"C = {_floats(m.sellmeier_C[i])} }} }}")
+
+
 def save_scene(scene: Scene, path: str | os.PathLike) -> None:
     """Write ``scene`` as a TOML file that :func:`~diffhall.load_scene` reads back to the
     same scene.
@@ -143,7 +154,10 @@ def _write_toml(scene: Scene, files: dict[Any, str]) -> str:
         background = _floats(scene.background)
     out = ["# diffhall scene (docs/scene_file.md), written by diffhall.save_scene", ""]
     out += ["[render]", f"depth = {scene.depth}", f"spp = {scene.spp}",
-            f"background = {background}", ""]
+            f"background = {background}"]
+    if scene.wavelengths is not None:
+        out.append(f"wavelengths = {_floats(scene.wavelengths)}")
+    out.append("")
     single = len(scene.cameras) == 1 and scene.cameras[0].name == "default"
     for cam in scene.cameras:
         out.append("[camera]" if single else "[[cameras]]")
@@ -166,6 +180,9 @@ def _write_toml(scene: Scene, files: dict[Any, str]) -> str:
         for f in MATERIAL_SCALARS:
             if f == "eta" and conductor:  # a colour, with kappa
                 out += [f"eta = {_floats(m.eta_channels[i])}", f"kappa = {_floats(m.kappa[i])}"]
+                continue
+            if f == "eta" and m.law(i) != "scalar":
+                out.append(f"eta = {_eta_law(m, i)}")
                 continue
             out.append(f"{f} = {_float(getattr(m, f)[i])}")
         def image(field):

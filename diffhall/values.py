@@ -125,6 +125,9 @@ def rule_of(path: str) -> Rule:
     parts = path.split(".")
     if parts[0] == "materials" and len(parts) == 3 and parts[2] in _MATERIAL_RULES:
         return _MATERIAL_RULES[parts[2]]
+    if parts[0] == "materials" and len(parts) > 3 and parts[2] == "eta":
+        # a law of the wavelength: n_d and the Abbe number > 0, Sellmeier's B and C >= 0
+        return POSITIVE if parts[3] in ("n_d", "abbe") else CHANNEL
     if path in _COLOURS or (parts[0] == "lights" and parts[-1] == "color"):
         return CHANNEL
     if path == "medium.eta":

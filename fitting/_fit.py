@@ -236,32 +236,70 @@ def _solve(solver, fn, y0, args, max_steps, on_step=None, at_y0=None):
     if at_y0 is None or not at_y0.at(y0):
         at_y0 = _Evaluation(fn, y0, args)
         made += 1
-    leaves, where, terminate, result, y_eval = _start(solver, linear, y0, at_y0.expansion())
-    y = good_y = y0
+    # the solver moves z = y / scale (see column_scale)
+    flat0, unravel = ravel_pytree(y0)
+    scale = jnp.asarray(column_scale(to_host(at_y0.J)), dtype=flat0.dtype)
+
+    def to_y(z):
+        return unravel(z * scale)
+
+    def expansion(at):
+        r, J, y_at = at.expansion()
+        return r, J * scale, y_at / scale
+
+    z0 = flat0 / scale
+    leaves, where, terminate, result, z_eval = _start(solver, linear, z0, expansion(at_y0))
+    z = good_z = z0
     at_y = at_good = at_y0
     losses, ys, steps = [], [], 0
     while (steps < max_steps and not bool(terminate)
            and bool(result == optx.RESULTS.successful)):
-        if not at_y.at(y_eval):
-            at_eval = _Evaluation(fn, y_eval, args)
+        if not at_y.at(to_y(z_eval)):
+            at_eval = _Evaluation(fn, to_y(z_eval), args)
             made += 1
         else:
             at_eval = at_y
-        y, leaves, terminate, result, loss, good_y, y_eval = _step(
-            solver, linear, y, at_eval.expansion(), leaves, where, good_y)
-        if at_eval.at(y):  # the step accepted the point it evaluated
+        z, leaves, terminate, result, loss, good_z, z_eval = _step(
+            solver, linear, z, expansion(at_eval), leaves, where, good_z)
+        if at_eval.at(to_y(z)):  # the step accepted the point it evaluated
             at_y = at_eval
         if np.isfinite(float(loss)):
             at_good = at_y
         steps += 1
         losses.append(loss)
-        ys.append(y)
+        ys.append(to_y(z))
         if on_step is not None:
             on_step(loss)
     if bool(result == optx.RESULTS.successful) and not bool(terminate):
         result = optx.RESULTS.nonlinear_max_steps_reached
+    good_y = to_y(good_z)
     return (good_y, steps, bool(terminate), result, losses, ys, made,
             at_good if at_good.at(good_y) else None)
+
+
+COLUMN_RATIO_FLOOR = 1e-2
+"""The solver's coordinates are scaled so that no Jacobian column is weaker than this
+fraction of the strongest (:func:`column_scale`)."""
+
+
+def column_scale(J: np.ndarray) -> np.ndarray:
+    """Per coordinate, the scale s of the coordinates z = y / s the solver moves: a
+    Jacobian column weaker than :data:`COLUMN_RATIO_FLOOR` times the strongest is
+    scaled up to about that ratio, the others keep s = 1 (the fit as unscaled); each s
+    is a power of two, so that y = s z is exact.
+
+    Without it a fit of parameters of very different sensitivity stalls: an index n_d
+    changes the image ~1e4 times more per unit than an Abbe number does, and the
+    damped steps of Levenberg-Marquardt (a multiple of the identity, in float32) never
+    move the insensitive one. Equalising every column instead changes which minimum
+    fits of moderately different sensitivities (1e-2 and above) reach."""
+    norms = np.sqrt(np.sum(np.square(np.asarray(J, dtype=np.float64)), axis=0))
+    used = np.isfinite(norms) & (norms > 0)
+    if not np.any(used):
+        return np.ones(norms.shape)
+    floor = COLUMN_RATIO_FLOOR * np.max(norms[used])
+    ratio = np.where(used, floor / np.where(used, norms, 1.0), 1.0)
+    return np.exp2(np.round(np.log2(np.maximum(ratio, 1.0))))
 
 
 @_jit

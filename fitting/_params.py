@@ -135,10 +135,11 @@ def _bound(scene: dh.Scene, path: str) -> str:
         if field == "eta" and scene.materials.fresnel(
                 scene.materials.index(parts[1])) == "conductor":
             return "positive"  # a metal's eta per channel, often below 1
-        if field == "eta":
-            start = float(scene.get(path))
+        if field in ("eta", "n_d"):
+            # a colour of indices (dispersion) stays on one side of the medium's as a whole
+            start = float(jnp.mean(scene.get(path)))
             return "below" if start < float(scene.medium.eta) else "above"
-        return "positive"  # n, n_t and the colours
+        return "positive"  # n, n_t, the colours, the Abbe number and Sellmeier's B and C
     if path == "medium.T":
         return "unit"
     if parts[0] == "lights" and field == "position":

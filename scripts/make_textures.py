@@ -4,6 +4,9 @@
 
 - ``wood.png``: 64 x 64 RGB, sRGB 8-bit: wavy dark rings on light wood with a fine
   grain, every term periodic over the image, so it tiles without a seam.
+- ``stripes.png``: 32 x 32 grey, sRGB 8-bit: vertical white and black stripes, four
+  texels each, so that what a glass ball disperses shows as colour fringes at their
+  edges.
 - ``sky.npy``: a 128 x 64 equirectangular environment (linear float32, +y up, the
   centre column seen looking along -z): white at the horizon to blue at the zenith,
   grey below, a broad glow around the sun, and along the horizon a band whose hue turns once around
@@ -66,11 +69,18 @@ def sky(width: int = 128, height: int = 64) -> np.ndarray:
     return image + sun[..., None] * np.array([1.0, 0.95, 0.85])
 
 
+def stripes(size: int = 32, width: int = 4) -> np.ndarray:
+    """Linear grey (size, size): columns alternate between white and near-black."""
+    white = ((np.arange(size) // width) % 2 == 0).astype(float)
+    return np.broadcast_to(0.03 + 0.97 * white, (size, size)).copy()
+
+
 def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     save_image(OUT / "wood.png", wood())
+    save_image(OUT / "stripes.png", stripes())
     save_image(OUT / "sky.npy", sky().astype(np.float32))
-    print(f"wrote {OUT / 'wood.png'} and {OUT / 'sky.npy'}")
+    print(f"wrote {OUT / 'wood.png'}, {OUT / 'stripes.png'} and {OUT / 'sky.npy'}")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ def test_benchmark_command_writes_json(tmp_path):
     p = subprocess.run(
         [sys.executable, "-m", "benchmarks", "--sizes", "16", "--cases",
          "forward,gradient,jacobian", "--repeats", "1", "--no-peer", "--legacy-size", "0",
-         "--interleaved-repeats", "2", "--footprint-repeats", "0", "--out", str(out)],
+         "--interleaved-repeats", "2", "--footprint-repeats", "0", "--dispersion-repeats", "0",
+         "--out", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )
     assert p.returncode == 0, p.stderr + p.stdout
@@ -68,3 +69,28 @@ def test_point_sampled_turns_every_checker_filter_off():
     scene = load_bench_scene(8)
     assert any(scene.materials.checker_box)
     assert not any(point_sampled(scene).materials.checker_box)
+
+
+def test_the_dispersion_case_reaches_the_table():
+    # its own run is left out of the command's test above; its report is printed here
+    import io
+
+    from benchmarks import run
+
+    dispersion = dict(case="dispersion", size=64, height=36, channels=8, repeats=3,
+                      compile_s={"dispersive": 6.0, "scalar": 4.0},
+                      median_s={"dispersive": 0.4, "scalar": 0.05}, ratio_median=8.0)
+    report = run.summarise({"results": [], "interleaved": [], "footprints": [],
+                            "dispersion": [dispersion], "peer": None})
+    text = io.StringIO()
+    run.print_table(report, file=text)
+    assert "64x36, C = 8, 3 rounds: dispersive 0.4000, one index 0.0500 (× 8.00)" in \
+        text.getvalue()
+
+
+def test_without_dispersion_traces_one_index_per_glass():
+    import diffhall as dh
+    from benchmarks.cases import DISPERSION_SCENE, without_dispersion
+
+    scene = dh.load_scene(DISPERSION_SCENE)
+    assert scene.dispersive and not without_dispersion(scene).dispersive
