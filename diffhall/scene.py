@@ -24,7 +24,7 @@ from jaxtyping import Array, Float
 
 from . import cache
 from .dispersion import DISPERSIVE_LAWS, law_values
-from .metals import METALS, RGB_WAVELENGTHS_NM
+from .metals import METALS, RGB_WAVELENGTHS_NM, metal_index
 from .spectra import check_wavelengths
 from .textures import default_u_axis as plane_u_axis
 from .values import check_value
@@ -216,8 +216,9 @@ def conductor_index(spec: Mapping[str, Any], C: int, name: str,
                     wavelengths: Sequence[float] | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
     """(eta, kappa) per channel of a material of ``fresnel = "conductor"``: ``eta`` a
-    colour or a named metal (:data:`diffhall.metals.METALS`, which sets kappa too, at
-    :data:`diffhall.metals.RGB_WAVELENGTHS_NM`), ``kappa`` a colour."""
+    colour or a named metal, which sets kappa too (:data:`diffhall.metals.METALS` at
+    R, G, B without ``wavelengths``, else :func:`diffhall.metals.metal_index`),
+    ``kappa`` a colour."""
     eta = spec.get("eta", 1.0)
     if float(spec.get("k_st", 0.0)) != 0.0:
         raise SceneError(f"materials.{name}.k_st: a conductor transmits nothing: "
@@ -226,17 +227,18 @@ def conductor_index(spec: Mapping[str, Any], C: int, name: str,
         if eta not in METALS:
             raise SceneError(f"materials.{name}.eta: unknown metal {eta!r} (known: "
                              f"{', '.join(METALS)})")
-        if C != 3 or (wavelengths is not None and tuple(wavelengths) != RGB_WAVELENGTHS_NM):
-            raise SceneError(f"materials.{name}.eta: the named metals are known at three "
-                             f"channels, R, G, B at {', '.join(map(str, RGB_WAVELENGTHS_NM))} "
-                             f"nm; the scene's channels are {C}"
-                             + ("" if wavelengths is None else
-                                f" at {', '.join(map(str, wavelengths))} nm")
-                             + ": give eta and kappa as colours")
         if "kappa" in spec:
             raise SceneError(f"materials.{name}.kappa: the metal {eta!r} sets it")
-        n, k = METALS[eta]
-        return np.asarray(n, dtype=float), np.asarray(k, dtype=float)
+        if wavelengths is None:
+            if C != 3:
+                raise SceneError(f"materials.{name}.eta: a named metal needs the channels' "
+                                 f"wavelengths: give [render] wavelengths ({C} of them)")
+            n, k = METALS[eta]
+            return np.asarray(n, dtype=float), np.asarray(k, dtype=float)
+        try:
+            return metal_index(eta, wavelengths)
+        except ValueError as err:
+            raise SceneError(f"materials.{name}.eta: {err}") from None
     n = _colour(eta, C, f"materials.{name}.eta")
     k = _colour(spec.get("kappa", 0.0), C, f"materials.{name}.kappa")
     if np.any(n <= 0) or np.any(k < 0):

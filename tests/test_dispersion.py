@@ -16,6 +16,7 @@ import diffhall as dh
 import fitting
 from diffhall import cli
 from diffhall.dispersion import FRAUNHOFER_NM, GLASSES, abbe_index, channel_indices, sellmeier_index
+from diffhall.metals import METALS, RGB_WAVELENGTHS_NM, TABLES, metal_index
 from diffhall.spectra import spectrum_to_srgb
 from fitting._fit import column_scale
 
@@ -247,15 +248,32 @@ def test_bad_dispersion_input_is_refused_with_its_line(old, new, words):
     assert str(err.value).startswith("d.toml:")
 
 
-def test_a_law_needs_wavelengths_and_named_metals_need_rgb():
+def test_laws_and_named_metals_need_wavelengths():
     cam = dh.make_camera([0, 0, 5], [0, 0, 0], 30.0, 8, 8)
     with pytest.raises(dh.SceneError, match="needs the channels' wavelengths"):
         dh.make_scene(cameras=cam, materials={"g": dict(eta="BK7")}, objects=[],
                       n_channels=5)
-    with pytest.raises(dh.SceneError, match="named metals are known at three"):
-        dh.make_scene(cameras=cam, materials={"m": dict(eta="gold", fresnel="conductor",
-                                                        k_sr=1.0)},
-                      objects=[], wavelengths=[640.0, 540.0, 440.0])
+    gold = {"m": dict(eta="gold", fresnel="conductor", k_sr=1.0)}
+    with pytest.raises(dh.SceneError, match="named metal needs the channels' wavelengths"):
+        dh.make_scene(cameras=cam, materials=gold, objects=[], n_channels=5)
+    # at other wavelengths, the published tables interpolated; at R, G, B's the same
+    # values to their rounding
+    for wavelengths in ([400.0, 500.0, 600.0, 700.0, 800.0], list(RGB_WAVELENGTHS_NM)):
+        scene = dh.make_scene(cameras=cam, materials=gold, objects=[], wavelengths=wavelengths)
+        n, k = (np.asarray(scene.get(f"materials.m.{f}")) for f in ("eta", "kappa"))
+        table = TABLES["gold"]
+        np.testing.assert_allclose(n, np.interp(np.asarray(wavelengths) / 1e3, table[:, 0],
+                                                table[:, 1]), rtol=1e-6)
+        np.testing.assert_allclose(k, np.interp(np.asarray(wavelengths) / 1e3, table[:, 0],
+                                                table[:, 2]), rtol=1e-6)
+    for name, (n, k) in METALS.items():
+        got = metal_index(name, RGB_WAVELENGTHS_NM)
+        np.testing.assert_allclose(got[0], n, atol=6e-5)
+        np.testing.assert_allclose(got[1], k, atol=6e-5)
+    # gold reflects red more than blue
+    n, k = metal_index("gold", [450.0, 650.0])
+    R = ((n - 1) ** 2 + k**2) / ((n + 1) ** 2 + k**2)
+    assert R[1] > R[0] + 0.3
     # three channels without wavelengths stand for R, G, B
     scene = dh.make_scene(cameras=cam, materials={"g": dict(eta="BK7")}, objects=[])
     np.testing.assert_array_equal(np.asarray(scene.channel_wavelengths()), [650, 550, 450])
