@@ -93,7 +93,7 @@ def primitives(scene) -> Primitives:
     tri = scene.triangles
     return make_primitives(scene.spheres.center, scene.spheres.radius, scene.planes.point,
                            scene.planes.normal, scene.planes.u_axis,
-                           None if tri is None else tri.vertices,
+                           None if tri is None else tri.placed_vertices(),
                            None if tri is None else tri.shading_normals())
 
 

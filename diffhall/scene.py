@@ -25,6 +25,7 @@ from jaxtyping import Array, Float
 from . import cache
 from .dispersion import DISPERSIVE_LAWS, law_values
 from .metals import METALS, RGB_WAVELENGTHS_NM, metal_index
+from .safe import safe_div
 from .spectra import check_wavelengths
 from .textures import default_u_axis as plane_u_axis
 from .values import check_value
@@ -174,24 +175,68 @@ class Planes(eqx.Module):
 
 
 class Triangles(eqx.Module):
-    """Every mesh's triangles, stacked in object order (docs/scene_file.md's meshes)."""
+    """Every mesh's triangles, stacked in object order (docs/scene_file.md's meshes),
+    in each mesh's own coordinates, and each mesh's placement: scaled, then rotated
+    about x, y and z, then translated (:meth:`placed_vertices`)."""
 
     vertices: Float[Array, "T 3 3"]  # each triangle's corners, counter-clockwise from outside
     normals: Float[Array, "T 3 3"]  # the shading normals at the corners, where smooth
     material: tuple[int, ...] = eqx.field(static=True)  # material index of each triangle
     smooth: tuple[bool, ...] = eqx.field(static=True)  # per mesh: interpolate the normals
     counts: tuple[int, ...] = eqx.field(static=True)  # per mesh: its number of triangles
-    # per mesh: where it came from, for the scene writer (a file and its placement, as
+    # per mesh: where it came from, for the scene writer (a file and how it is read, as
     # sorted (key, value) pairs; () for a mesh given as arrays)
     sources: tuple[tuple, ...] = eqx.field(static=True, default=())
+    translate: Float[Array, "K 3"] | None = None  # per mesh: where its origin goes
+    scale: Float[Array, "K 3"] | None = None  # per mesh: its scale along x, y, z (first)
+    rotate: Float[Array, "K 3"] | None = None  # per mesh: degrees about x, then y, then z
+
+    def mesh_of(self) -> np.ndarray:
+        """The mesh (0 .. K - 1) each triangle belongs to."""
+        return np.repeat(np.arange(len(self.counts)), np.asarray(self.counts, int))
+
+    def _matrices(self) -> tuple[Array, Array]:
+        """Per triangle, its mesh's R diag(s) and R diag(1 / s) (the normals')."""
+        a = jnp.deg2rad(self.rotate)
+        c, s_ = jnp.cos(a), jnp.sin(a)
+        one, zero = jnp.ones_like(c[:, 0]), jnp.zeros_like(c[:, 0])
+
+        def rows(*r):
+            return jnp.stack([jnp.stack(x, axis=-1) for x in r], axis=-2)
+
+        rx = rows((one, zero, zero), (zero, c[:, 0], -s_[:, 0]), (zero, s_[:, 0], c[:, 0]))
+        ry = rows((c[:, 1], zero, s_[:, 1]), (zero, one, zero), (-s_[:, 1], zero, c[:, 1]))
+        rz = rows((c[:, 2], -s_[:, 2], zero), (s_[:, 2], c[:, 2], zero), (zero, zero, one))
+        R = rz @ ry @ rx
+        # a scale of 0 is refused where it is set; held finite here all the same
+        inverse = safe_div(jnp.ones_like(self.scale), self.scale)
+        which = self.mesh_of()
+        return (jnp.take(R * self.scale[:, None, :], which, axis=0),
+                jnp.take(R * inverse[:, None, :], which, axis=0))
+
+    def placed_vertices(self) -> Array:
+        """The corners (T, 3, 3) in world space."""
+        if self.translate is None:
+            return self.vertices
+        M, _ = self._matrices()
+        t = jnp.take(self.translate, self.mesh_of(), axis=0)
+        return jnp.einsum("tij,tcj->tci", M, self.vertices) + t[:, None, :]
+
+    def placed_normals(self) -> Array:
+        """The corners' normals (T, 3, 3) in world space: by the inverse transpose of
+        the placement, R diag(1 / s), unnormalised (the intersection normalises)."""
+        if self.translate is None:
+            return self.normals
+        _, N = self._matrices()
+        return jnp.einsum("tij,tcj->tci", N, self.normals)
 
     def shading_normals(self) -> Array:
         """The normals (T, 3, 3) the hits interpolate: the corners' normals on a smooth
         mesh, each triangle's geometric normal (from its corners) on a flat one."""
-        v = self.vertices
+        v = self.placed_vertices()
         flat = jnp.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
         smooth = np.repeat(np.asarray(self.smooth, bool), np.asarray(self.counts, int))
-        return jnp.where(smooth[:, None, None], self.normals, flat[:, None, :])
+        return jnp.where(smooth[:, None, None], self.placed_normals(), flat[:, None, :])
 
 
 class Medium(eqx.Module):
@@ -353,6 +398,13 @@ class Scene(eqx.Module):
                 raise SceneError(
                     f"{path}: expected a value of shape {target_shape}, got {value.shape}"
                 ) from None
+        if where is _STATIC_WHERE["mesh.scale"] and not any(
+                isinstance(x, jax.core.Tracer) for x in (value, old)) and \
+                np.prod(np.sign(np.asarray(value))) != np.prod(np.sign(np.asarray(old[index]))):
+            # whether the mesh is mirrored decided its faces' winding when it was read
+            raise SceneError(f"{path}: a scale that mirrors the mesh (an odd number of "
+                             "negative factors) is fixed when the mesh is read: keep its "
+                             f"signs, {np.sign(np.asarray(old[index])).tolist()}")
         new = old.at[index].set(value)
         if where is _MATERIAL_WHERE["F_dr"] and not self.materials.checker[index[0]]:
             # a plain F_dr lives in slot 0; keep slot 1 equal so files and reprs stay tidy
@@ -398,9 +450,12 @@ _STATIC_WHERE = {
     "plane.point": lambda s: s.planes.point,
     "plane.normal": lambda s: s.planes.normal,
     "plane.u_axis": lambda s: s.planes.u_axis,
+    "mesh.translate": lambda s: s.triangles.translate,
+    "mesh.scale": lambda s: s.triangles.scale,
+    "mesh.rotate": lambda s: s.triangles.rotate,
 }
 OBJECT_PATH_FIELDS = {"sphere": ("center", "radius"), "plane": ("point", "normal", "u_axis"),
-                      "mesh": ()}
+                      "mesh": ("translate", "scale", "rotate")}
 
 
 def leaf_indices(scene: Scene) -> Scene:
@@ -706,6 +761,7 @@ def make_scene(
 
     sph_c, sph_r, sph_m, pl_p, pl_n, pl_u, pl_m, order = [], [], [], [], [], [], [], []
     tri_v, tri_n, tri_m, tri_smooth, tri_counts, tri_sources = [], [], [], [], [], []
+    tri_place: dict[str, list] = {"translate": [], "scale": [], "rotate": []}
     for i, obj in enumerate(objects):
         if obj["type"] == "sphere":
             order.append(("sphere", len(sph_r)))
@@ -736,6 +792,8 @@ def make_scene(
                                      "enclose its inside")
             tri_v.append(mesh["vertices"][mesh["faces"]])
             tri_n.append(mesh["normals"][mesh["faces"]])
+            for key in tri_place:
+                tri_place[key].append(mesh["placement"][key])
             tri_m += [index[name] for name in face_names]
             tri_smooth.append(bool(mesh["smooth"]))
             tri_counts.append(len(mesh["faces"]))
@@ -817,7 +875,8 @@ def make_scene(
             vertices=_array(np.concatenate(tri_v).reshape(-1, 3, 3)),
             normals=_array(np.concatenate(tri_n).reshape(-1, 3, 3)),
             material=tuple(tri_m), smooth=tuple(tri_smooth), counts=tuple(tri_counts),
-            sources=tuple(tri_sources)),
+            sources=tuple(tri_sources),
+            **{k: _array(np.asarray(v, dtype=float).reshape(-1, 3)) for k, v in tri_place.items()}),
         wavelengths=None if wavelengths is None else _array(np.asarray(wavelengths, float)),
     )
 
@@ -879,9 +938,14 @@ def _mesh(obj: Mapping[str, Any], where: str) -> dict[str, Any]:
     smooth = bool(obj.get("smooth", False))
     if smooth and normals is None:
         normals = mesh_file.vertex_normals(vertices, faces)
-    vertices, normals = mesh_file.transform(vertices, normals, **{
-        "translate": placement["translate"], "scale": placement["scale"],
-        "rotate_degrees": placement["rotate"]})
+    # placed in the traced program (Triangles.placed_vertices): the placement is a
+    # parameter; a mirroring scale's reversed winding is structure, decided here
+    placement = {k: np.broadcast_to(np.asarray(v, float), (3,)).copy()
+                 for k, v in placement.items()}
+    if not np.all(np.isfinite(np.concatenate(list(placement.values())))) or \
+            np.any(placement["scale"] == 0.0):
+        raise SceneError(f"{where}: a mesh's translate, scale and rotate must be finite and "
+                         f"its scale non-zero, got scale {placement['scale'].tolist()}")
     if mesh_file.reverses_winding(placement["scale"]):
         faces = faces[:, ::-1]
     if normals is None:
@@ -889,10 +953,8 @@ def _mesh(obj: Mapping[str, Any], where: str) -> dict[str, Any]:
     source = ()
     if "file" in obj:
         source = tuple(sorted({"file": str(obj["file"]), "smooth": smooth,
-                               "material": obj.get("material"),
-                               **{k: tuple(np.broadcast_to(np.asarray(v, float), (3,)).tolist())
-                                  for k, v in placement.items()}
-                               }.items()))
-    return dict(vertices=vertices, faces=np.asarray(faces, dtype=np.int64), normals=normals,
+                               "material": obj.get("material")}.items()))
+    return dict(vertices=np.asarray(vertices, dtype=float),
+                faces=np.asarray(faces, dtype=np.int64), normals=normals,
                 face_materials=names, closed=mesh_file.is_closed(faces), smooth=smooth,
-                file_materials=file_materials, source=source)
+                file_materials=file_materials, source=source, placement=placement)

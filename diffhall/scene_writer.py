@@ -214,10 +214,11 @@ def _write_toml(scene: Scene, files: dict[Any, str]) -> str:
                 raise SceneError(f"objects.{i}: a mesh given as arrays (make_scene's "
                                  "vertices and faces) has no file to name: write it as an "
                                  "OBJ file and give that")
+            tri = scene.triangles
             out += [f"file = {_string(source['file'])}",
-                    f"translate = {_floats(source['translate'])}",
-                    f"scale = {_floats(source['scale'])}",
-                    f"rotate = {_floats(source['rotate'])}",
+                    f"translate = {_floats(tri.translate[k])}",
+                    f"scale = {_floats(tri.scale[k])}",
+                    f"rotate = {_floats(tri.rotate[k])}",
                     f"smooth = {'true' if source['smooth'] else 'false'}"]
             if source.get("material") is not None:
                 out.append(f"material = {_string(source['material'])}")

@@ -173,6 +173,8 @@ def check_value(path: str, value: Any, dtype: Any) -> None:
         if np.any((w == 0.0) & ~np.any(np.asarray(array)[..., :3] != 0, axis=-1)):
             raise ValueError("a directional light (w = 0) needs a non-zero direction "
                              "(x, y, z)")
+    if parts[0] == "objects" and parts[-1] == "scale" and np.any(array == 0):
+        raise ValueError("has a zero: a mesh's scale must be non-zero along x, y and z")
     if parts[-1] == "normal" and array.size and not np.any(array != 0):
         raise ValueError("is zero: expected a non-zero direction (the plane's outside)")
 

@@ -144,6 +144,9 @@ def _bound(scene: dh.Scene, path: str) -> str:
         return "unit"
     if parts[0] == "lights" and field == "position":
         return "real"
+    if parts[0] == "objects" and field == "scale" and bool(np.all(
+            np.asarray(scene.get(path)) > 0)):
+        return "positive"  # a mesh's scale: never through 0, where the mesh vanishes
     if parts[0] == "objects" and field != "radius":
         return "real"
     if parts[0] == "cameras" and field != "fov":

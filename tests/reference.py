@@ -1,6 +1,6 @@
 """An independent plain-NumPy (float64) implementation of docs/model.md.
 
-Written from docs/model.md alone, not from diffhall's code: a straightforward recursive
+Written from docs/model.md and docs/scene_file.md alone, not from diffhall's code: a straightforward recursive
 tracer, one ray at a time, slow and obvious. It reads a *spec*: the keyword
 arguments of ``diffhall.make_scene`` with the camera given as a dict of
 ``make_camera``'s arguments (``scene_from_spec`` turns a spec into a diffhall
@@ -102,6 +102,9 @@ class Reference:
             self.materials[name] = mat
         self.objects = []
         for obj in spec["objects"]:
+            if obj["type"] == "mesh":
+                self.objects += triangles(obj, self.materials[obj["material"]])
+                continue
             o = {"type": obj["type"], "material": self.materials[obj["material"]]}
             if obj["type"] == "sphere":
                 o["center"] = np.asarray(obj["center"], dtype=np.float64)
@@ -135,6 +138,8 @@ class Reference:
                 return [], margin
             s = math.sqrt(disc)
             return [-b - s, -b + s], margin
+        if obj["type"] == "triangle":
+            return triangle_root(obj, o, d)
         denom = float(d @ obj["normal"])
         # a ray (nearly) parallel to the plane: a crossing at a huge t, or none
         margin = abs(denom)
@@ -309,6 +314,61 @@ class Reference:
         out["margin"] = margin
         out["reaches_specular"] = reaches
         return out
+
+
+def rotation(degrees) -> np.ndarray:
+    """About x, then y, then z (fixed axes), right-handed."""
+    out = np.eye(3)
+    for axis, angle in enumerate(np.radians(np.asarray(degrees, dtype=np.float64))):
+        c, s = math.cos(angle), math.sin(angle)
+        i, j = [k for k in range(3) if k != axis]
+        turn = np.eye(3)
+        turn[i, i], turn[i, j], turn[j, i], turn[j, j] = c, -s, s, c
+        if axis == 1:  # about y: z turns towards x
+            turn[i, j], turn[j, i] = s, -s
+        out = turn @ out
+    return out
+
+
+def triangles(obj: dict[str, Any], material: dict) -> list[dict]:
+    """A mesh spec (vertices, faces, translate, scale, rotate; flat) as triangle
+    objects in world space: scaled, rotated, translated; a mirroring scale reverses
+    the faces, so that they stay counter-clockwise from outside."""
+    v = np.asarray(obj["vertices"], dtype=np.float64)
+    faces = np.asarray(obj["faces"], dtype=int)
+    scale = np.broadcast_to(np.asarray(obj.get("scale", 1.0), dtype=np.float64), (3,))
+    world = (v * scale) @ rotation(obj.get("rotate", (0.0, 0.0, 0.0))).T + np.asarray(
+        obj.get("translate", (0.0, 0.0, 0.0)), dtype=np.float64)
+    if np.prod(np.sign(scale)) < 0:
+        faces = faces[:, ::-1]
+    out = []
+    for a, b, c in faces:
+        p0, p1, p2 = world[a], world[b], world[c]
+        out.append({"type": "triangle", "material": material, "corners": (p0, p1, p2),
+                    "normal": normalize(np.cross(p1 - p0, p2 - p0))})
+    return out
+
+
+def triangle_root(obj: dict, o: np.ndarray, d: np.ndarray) -> tuple[list[float], float]:
+    """The ray parameter where o + t d meets the triangle (o + t d = p0 + u e1 + v e2
+    with u, v >= 0 and u + v <= 1), and a margin: how far the meeting point is from the
+    triangle's edges, in barycentric units (a ray parallel to it: how parallel)."""
+    p0, p1, p2 = obj["corners"]
+    e1, e2 = p1 - p0, p2 - p0
+    q = np.cross(d, e2)
+    det = float(e1 @ q)
+    scale = math.sqrt(float(np.cross(e1, e2) @ np.cross(e1, e2)))
+    if abs(det) <= 1e-12 * scale:
+        return [], abs(det) / scale
+    s = o - p0
+    u = float(s @ q) / det
+    r = np.cross(s, e1)
+    v = float(d @ r) / det
+    t = float(e2 @ r) / det
+    margin = min(abs(u), abs(v), abs(1.0 - u - v), abs(det) / scale)
+    if u < 0 or v < 0 or u + v > 1:
+        return [], margin
+    return [t], margin
 
 
 def render(spec: dict[str, Any]) -> dict[str, np.ndarray]:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import diffhall as dh
-from diffhall import intersect, mesh_shapes, shading
+from diffhall import intersect, mesh_file, mesh_shapes, shading
 from diffhall.scene import SceneError
 from diffhall.vec import Vec3
 
@@ -177,41 +177,90 @@ def test_an_icosphere_renders_like_the_sphere_closer_as_it_is_subdivided():
     assert errors[1] < 0.85 * errors[0] and errors[2] < 0.85 * errors[1], errors
 
 
-def test_vertex_gradients_match_central_differences():
-    """The derivative image of a flat (faceted) cube's vertex positions, moved along a
-    random direction, in forward mode and by loss_and_grad's reverse pass, against
-    float64 central differences at the pixels where those are smooth."""
+def test_vertex_and_placement_gradients_match_central_differences():
+    """The derivative images of a flat (faceted) cube's vertex positions and of its
+    placement (translate, scale, rotate), each moved along a random direction, in
+    forward mode and by loss_and_grad's reverse pass, against float64 central
+    differences at the pixels where those are smooth."""
     v, f = mesh_shapes.cube()
+    names = ("vertices", "translate", "scale", "rotate")
     with jax.enable_x64(True):
         scene = one_object_scene(dict(type="mesh", vertices=v * 0.7, faces=f, material="red",
+                                      translate=[0.1, 0.0, -0.1], scale=[1.0, 0.9, 1.1],
                                       rotate=[20.0, 30.0, 0.0]), size=20)
         rng = np.random.default_rng(5)
-        direction = jnp.asarray(rng.normal(size=scene.triangles.vertices.shape))
+        directions = {n: jnp.asarray(rng.normal(size=getattr(scene.triangles, n).shape))
+                      for n in names}
+        directions["scale"] = 0.3 * directions["scale"]
+        directions["rotate"] = 20.0 * directions["rotate"]  # degrees
 
-        def render_at(h):
-            return dh.render(eqx.tree_at(lambda s: s.triangles.vertices, scene,
-                                         scene.triangles.vertices + h * direction))
+        def moved(h):
+            tri = scene.triangles
+            tri = eqx.tree_at(lambda t: tuple(getattr(t, n) for n in names), tri,
+                              tuple(getattr(tri, n) + h[i] * directions[n]
+                                    for i, n in enumerate(names)))
+            return eqx.tree_at(lambda s: s.triangles, scene, tri)
 
-        _, tangent = jax.jvp(render_at, (0.0,), (1.0,))
-        tangent = np.asarray(tangent)
+        tangents = np.asarray(jax.jacfwd(lambda h: dh.render(moved(h)))(jnp.zeros(4)))
+        assert np.isfinite(tangents).all()
         h = 1e-5
-        fd = (np.asarray(render_at(h)) - np.asarray(render_at(-h))) / (2 * h)
-        fd_half = (np.asarray(render_at(h / 2)) - np.asarray(render_at(-h / 2))) / h
-        smooth = np.all(np.abs(fd - fd_half) < 1e-4, axis=-1)
-        assert smooth.mean() > 0.9
-        assert np.abs(tangent[smooth]).max() > 1e-2  # the cube's pixels move
-        np.testing.assert_allclose(tangent[smooth], fd[smooth], atol=1e-6, rtol=1e-5)
-        assert np.isfinite(tangent).all()
-        # reverse mode: the gradient of a loss along the same direction
-        target = np.asarray(render_at(0.02))
-        _, grad = dh.loss_and_grad(scene, target, wrt=lambda s: s.triangles.vertices)
+        for i, name in enumerate(names):
+            step = np.eye(4)[i]
+
+            def difference(h):
+                return (np.asarray(dh.render(moved(h * step)))
+                        - np.asarray(dh.render(moved(-h * step)))) / (2 * h)
+
+            fd, fd_half = difference(h), difference(h / 2)
+            smooth = np.all(np.abs(fd - fd_half) < 1e-4, axis=-1)
+            assert smooth.mean() > 0.9, name
+            tangent = tangents[..., i]
+            assert np.abs(tangent[smooth]).max() > 1e-2, name  # the cube's pixels move
+            np.testing.assert_allclose(tangent[smooth], fd[smooth], atol=1e-6, rtol=1e-5,
+                                       err_msg=name)
+        # reverse mode: the gradient of a loss along all four directions at once
+        target = np.asarray(dh.render(moved(jnp.full(4, 0.02))))
+        _, grad = dh.loss_and_grad(scene, target, wrt=lambda s: s.triangles)
 
         def loss(h):
-            return jnp.mean((render_at(h) - target) ** 2)
+            return float(jnp.mean((dh.render(moved(jnp.full(4, h))) - target) ** 2))
 
-        slope = float(jnp.sum(grad * direction))
-        fd_loss = (float(loss(h)) - float(loss(-h))) / (2 * h)
+        slope = sum(float(jnp.sum(getattr(grad, n) * directions[n])) for n in names)
+        fd_loss = (loss(h) - loss(-h)) / (2 * h)
         assert slope == pytest.approx(fd_loss, rel=1e-3)
+
+
+def test_a_mesh_is_placed_by_its_translate_scale_and_rotate():
+    v, f = mesh_shapes.cube()
+    placement = dict(translate=[0.2, 0.1, -0.3], scale=[0.6, 0.8, 0.7], rotate=[20.0, 35.0, 10.0])
+    placed = one_object_scene(dict(type="mesh", vertices=v, faces=f, material="red",
+                                   **placement), size=16)
+    baked_v, _ = mesh_file.transform(v, None, placement["translate"], placement["scale"],
+                                     placement["rotate"])
+    baked = one_object_scene(dict(type="mesh", vertices=baked_v, faces=f, material="red"),
+                             size=16)
+    np.testing.assert_allclose(placed.triangles.placed_vertices(),
+                               baked.triangles.vertices, atol=1e-6)
+    np.testing.assert_array_equal(baked.triangles.placed_vertices(),
+                                  baked.triangles.vertices)
+    a, b = np.asarray(dh.render(placed)), np.asarray(dh.render(baked))
+    assert np.mean(np.all(np.abs(a - b) < 1e-4, axis=-1)) > 0.98
+    # the placement is a parameter path of the object
+    assert {"objects.0.translate", "objects.0.scale", "objects.0.rotate"} <= set(placed.paths())
+    moved = placed.set("objects.0.translate", [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(moved.get("objects.0.translate"), [0.0, 0.0, 0.0])
+    assert not np.array_equal(dh.render(moved), a)
+    with pytest.raises(SceneError, match="mirrors the mesh"):
+        placed.set("objects.0.scale", [-0.6, 0.8, 0.7])
+    with pytest.raises(SceneError, match="scale must be non-zero"):
+        placed.set("objects.0.scale", [0.0, 0.8, 0.7])
+    # a mirroring scale reverses the faces once, when the mesh is read: still closed,
+    # still counter-clockwise from outside
+    mirrored = one_object_scene(dict(type="mesh", vertices=v, faces=f, material="glass",
+                                     scale=[-0.6, 0.8, 0.7]), size=16)
+    w = np.asarray(mirrored.triangles.placed_vertices())
+    outward = np.cross(w[:, 1] - w[:, 0], w[:, 2] - w[:, 0])
+    assert np.all(np.sum(outward * w.mean(axis=1), axis=-1) > 0)
 
 
 SCENE_TOML = """
@@ -264,6 +313,11 @@ def test_a_scene_file_reads_a_mesh_and_its_mtl_materials(tmp_path):
     # the scene writer names the file and its placement: the copy renders the same
     dh.save_scene(scene, tmp_path / "copy.toml")
     np.testing.assert_array_equal(dh.render(dh.load_scene(tmp_path / "copy.toml")), image)
+    # a placement set (or fitted) is the one written
+    turned = scene.set("objects.0.rotate", [0.0, 50.0, 5.0])
+    dh.save_scene(turned, tmp_path / "turned.toml")
+    np.testing.assert_array_equal(dh.load_scene(tmp_path / "turned.toml").get("objects.0.rotate"),
+                                  [0.0, 50.0, 5.0])
     centre = image[8, 8]
     assert centre[2] > centre[0] or centre[1] > centre[0]  # the box is blue or green there
     # a scene's own material of the same name overrides the file's

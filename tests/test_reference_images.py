@@ -32,12 +32,14 @@ import pytest
 import reference as ref
 
 import diffhall as dh
+from diffhall import mesh_shapes
 
 ATOL = 3e-5
 RTOL = 5e-4
 MARGIN = 1e-4
 MAX_EXEMPT_FRACTION = 0.05
 
+CUBE = mesh_shapes.cube()  # the cube [-1, 1]^3 as data: 8 vertices, 12 faces
 CHECKER = {"checker": {"colors": [[0.9, 0.85, 0.8], [0.15, 0.2, 0.25]], "size": 0.7}}
 
 SPECS = {
@@ -168,6 +170,28 @@ SPECS = {
                       radius=0.33 + 0.03 * (k % 2), material=("red", "glass", "mirror")[k % 3])
                  for k in range(12)]
         + [dict(type="plane", point=[0.0, -1.0, 0.0], normal=[0.0, 1.0, 0.0], material="floor")],
+        lights=[dict(position=[3.0, 5.0, 4.0, 1.0], color=[1.0, 0.95, 0.9]),
+                dict(position=[-0.3, 1.0, 0.2, 0.0], color=[0.3, 0.3, 0.4])],
+        ambient=[0.1, 0.1, 0.12], background=[0.05, 0.05, 0.1], depth=3,
+    ),
+    # triangle meshes: a glass cube (its shadow crosses two faces) and a mirrored,
+    # turned plastic cube on the floor, placed by translate, scale and rotate
+    "cubes": dict(
+        camera=dict(eye=[0.0, 2.2, 5.0], look_at=[0.0, -0.3, 0.0], fov=45.0,
+                    width=16, height=16),
+        materials={
+            "glass": dict(k_dr=0.05, k_sr=0.1, k_st=0.8, n=50.0, n_t=30.0, eta=1.45,
+                          F_st=[0.8, 0.9, 0.85], T=[0.9, 0.95, 0.9], fresnel="dielectric"),
+            "plastic": dict(k_dr=0.6, k_sr=0.3, n=30.0, F_dr=[0.2, 0.5, 0.9]),
+            "floor": dict(k_dr=0.8, k_sr=0.1, n=5.0, F_dr=CHECKER),
+        },
+        objects=[
+            dict(type="mesh", vertices=CUBE[0], faces=CUBE[1], material="glass",
+                 translate=[-0.7, -0.35, 0.2], scale=0.6, rotate=[25.0, 40.0, 10.0]),
+            dict(type="mesh", vertices=CUBE[0], faces=CUBE[1], material="plastic",
+                 translate=[0.9, -0.6, -0.4], scale=[-0.4, 0.4, 0.5], rotate=[0.0, -30.0, 0.0]),
+            dict(type="plane", point=[0.0, -1.0, 0.0], normal=[0.0, 1.0, 0.0], material="floor"),
+        ],
         lights=[dict(position=[3.0, 5.0, 4.0, 1.0], color=[1.0, 0.95, 0.9]),
                 dict(position=[-0.3, 1.0, 0.2, 0.0], color=[0.3, 0.3, 0.4])],
         ambient=[0.1, 0.1, 0.12], background=[0.05, 0.05, 0.1], depth=3,
