@@ -4,6 +4,8 @@ gradients of vertex positions, and meshes read from OBJ files through scene file
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,7 @@ import numpy as np
 import pytest
 
 import diffhall as dh
+import fitting
 from diffhall import intersect, mesh_file, mesh_shapes, shading
 from diffhall.scene import SceneError
 from diffhall.vec import Vec3
@@ -328,3 +331,60 @@ def test_a_scene_file_reads_a_mesh_and_its_mtl_materials(tmp_path):
     (tmp_path / "box.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 7\n")
     with pytest.raises(SceneError, match="box.obj:3"):
         dh.load_scene(tmp_path / "scene.toml")
+
+
+TEAPOT_TOML = """
+[render]
+depth = 1
+[[cameras]]
+name = "front"
+eye = [0.0, 1.2, 4.0]
+look_at = [0.0, 0.1, 0.0]
+fov = 30.0
+width = 24
+height = 24
+[[cameras]]
+name = "side"
+eye = [3.6, 2.0, -1.0]
+look_at = [0.0, 0.1, 0.0]
+fov = 30.0
+width = 24
+height = 24
+[ambient]
+color = 0.2
+[[lights]]
+position = [4.0, 6.0, 5.0, 1.0]
+color = [0.9, 0.85, 0.8]
+[[lights]]
+position = [-3.0, 2.0, -4.0, 1.0]
+color = 0.4
+[materials.plastic]
+k_dr = 0.6
+k_sr = 0.35
+n = 60.0
+F_dr = [0.75, 0.2, 0.12]
+[[objects]]
+type = "mesh"
+file = "../meshes/teapot.obj"
+material = "plastic"
+scale = 0.55
+rotate = [0.0, -30.0, 0.0]
+translate = [0.0, -0.4, 0.0]
+smooth = true
+"""
+
+
+def test_a_fit_recovers_the_teapots_material_from_two_views():
+    """The Utah teapot (9,312 smooth triangles) seen from the front and the side: a
+    plastic's k_dr, k_sr and n, 25-35 % off at the start, from both views at once."""
+    scenes = Path(__file__).resolve().parents[1] / "data" / "scenes"
+    truth = dh.loads_scene(TEAPOT_TOML, filename=str(scenes / "teapot.toml"))
+    assert truth.triangles.vertices.shape == (9312, 3, 3)
+    targets = {c.name: dh.render(truth, c.name) for c in truth.cameras}
+    free = ["materials.plastic.k_dr", "materials.plastic.k_sr", "materials.plastic.n"]
+    true = {p: float(truth.get(p)) for p in free}
+    start = truth.set(free[0], 0.45).set(free[1], 0.5).set(free[2], 40.0)
+    result = fitting.fit(start, targets, free, progress=False)
+    assert result.converged, result.message
+    for p in free:
+        assert abs(result.params[p] / true[p] - 1) <= 1e-4, (p, result.params[p])
