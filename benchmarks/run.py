@@ -130,31 +130,26 @@ def run_all(sizes, cases, repeats, scene, peer, legacy_size, timeout, partial=No
             r.setdefault("size", legacy_size)
             r["emitters"] = "legacy"
             keep(r)
-    interleaved = []
-    for size in sizes if interleaved_repeats else ():
-        print(f"  running forward, gradient, gradient_shading and jacobian interleaved at "
-              f"{size}x{size} ...",
-              file=sys.stderr, flush=True)
-        interleaved.append(_subprocess_json(
-            ["benchmarks.cases", "interleaved", str(size), "--repeats",
-             str(interleaved_repeats), "--scene", str(scene)], timeout))
-        interleaved[-1].setdefault("size", size)
-    footprints = []
-    for size in sizes if footprint_repeats else ():
-        print(f"  running forward, gradient and jacobian with the checker filtered and "
-              f"point-sampled at {size}x{size} ...", file=sys.stderr, flush=True)
-        footprints.append(_subprocess_json(
-            ["benchmarks.cases", "footprints", str(size), "--repeats",
-             str(footprint_repeats), "--scene", str(scene)], timeout))
-        footprints[-1].setdefault("size", size)
-    dispersion = []
-    for size in sizes if dispersion_repeats else ():
-        print(f"  running the dispersion scene's forward render, dispersive and not, at "
-              f"width {size} ...", file=sys.stderr, flush=True)
-        dispersion.append(_subprocess_json(
-            ["benchmarks.cases", "dispersion", str(size), "--repeats",
-             str(dispersion_repeats)], timeout))
-        dispersion[-1].setdefault("size", size)
+    def side_by_side(case: str, repeats_: int, what: str, scene_args: list[str]) -> list:
+        """One ``benchmarks.cases CASE`` process per size (none where repeats_ is 0)."""
+        out = []
+        for size in sizes if repeats_ else ():
+            print(f"  running {what} at size {size} ...", file=sys.stderr, flush=True)
+            out.append(_subprocess_json(["benchmarks.cases", case, str(size), "--repeats",
+                                         str(repeats_), *scene_args], timeout))
+            out[-1].setdefault("size", size)
+        return out
+
+    on_scene = ["--scene", str(scene)]
+    interleaved = side_by_side(
+        "interleaved", interleaved_repeats,
+        "forward, gradient, gradient_shading and jacobian interleaved", on_scene)
+    footprints = side_by_side(
+        "footprints", footprint_repeats,
+        "forward, gradient and jacobian with the checker filtered and point-sampled", on_scene)
+    # its own scene, data/scenes/dispersion.toml, SIZE wide
+    dispersion = side_by_side("dispersion", dispersion_repeats,
+                              "the dispersion scene's forward render, dispersive and not", [])
     peer_result = None
     if peer:
         peer_size = 256 if 256 in sizes else max(sizes)
