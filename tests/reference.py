@@ -1,9 +1,9 @@
 """An independent plain-NumPy (float64) implementation of docs/model.md.
 
-Written from docs/model.md and docs/scene_file.md alone, not from diffhall's code: a straightforward recursive
-tracer, one ray at a time, slow and obvious. It reads a *spec*: the keyword
-arguments of ``diffhall.make_scene`` with the camera given as a dict of
-``make_camera``'s arguments (``scene_from_spec`` turns a spec into a diffhall
+Written from docs/model.md and docs/scene_file.md alone, not from diffhall's code: a
+straightforward recursive tracer, one ray at a time, slow and obvious. It reads a
+*spec*: the keyword arguments of ``diffhall.make_scene`` with the camera given as a
+dict of ``make_camera``'s arguments (``scene_from_spec`` turns a spec into a diffhall
 Scene; that glue is the only place this module touches diffhall).
 
 Besides the image it reports, per pixel, the smallest *decision margin* met
