@@ -286,7 +286,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             cache.disable()
         else:
             cache.enable()
-        return _run(func, args)
+        # a command is a process's one render or fit: its traced programs are kept
+        # beside the compiled ones, so that the next run traces nothing (docs/cache.md)
+        from . import traced
+
+        with traced.kept():
+            return _run(func, args)
 
 
 def _run(func: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:

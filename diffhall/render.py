@@ -17,7 +17,7 @@ import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
-from . import compiler, fusion_barrier, sharding
+from . import compiler, fusion_barrier, sharding, traced
 from .camera import pixel_spread, primary_directions
 from .ray_tree import TERMS, trace_rays
 from .scene import Camera, Scene
@@ -173,11 +173,19 @@ def render(
     if mesh is not None:
         progress = None
     index = scene.camera_index(camera)
-    if progress is not None and not compiler._staging() and not any(
-            isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(scene)):
+    concrete = not compiler._staging() and not any(
+        isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(scene))
+    if progress is not None and concrete:
         return _render_reporting(scene, index, int(tile_size), progress)
-    return _render(scene, index, int(tile_size), progress, mesh,
-                   fusion_barrier.is_forward_mode_only())
+    forward_only = fusion_barrier.is_forward_mode_only()
+    if concrete and progress is None and mesh is None and traced.active():
+        # the command line's: a traced program kept beside the compiled ones
+        tile = int(tile_size)
+        return traced.call(
+            "render", lambda s: _render(s, index, tile, None, None, forward_only), scene,
+            static=(index, tile, forward_only),
+            compiler_options=compiler.COMPILER_OPTIONS or None)
+    return _render(scene, index, int(tile_size), progress, mesh, forward_only)
 
 
 def render_terms(

@@ -26,6 +26,7 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import Array
 
 import diffhall as dh
+from diffhall import traced
 from diffhall.compiler import COMPILER_OPTIONS
 from diffhall.sharding import to_host
 
@@ -214,7 +215,12 @@ class _Evaluation:
 
     def __init__(self, fn, y, args):
         self.y = np.asarray(ravel_pytree(y)[0])
-        self.r, self.J = _jacobian(fn, y, args)
+        if fn.mesh is None and traced.active():
+            # the command line's: traced once per structure, across processes too
+            self.r, self.J = traced.call("fit-jacobian", _jacobian_of, fn, y, args,
+                                         compiler_options=COMPILER_OPTIONS or None)
+        else:
+            self.r, self.J = _jacobian(fn, y, args)
 
     def at(self, y) -> bool:
         return np.array_equal(np.asarray(ravel_pytree(y)[0]), self.y)
@@ -302,8 +308,7 @@ def column_scale(J: np.ndarray) -> np.ndarray:
     return np.exp2(np.round(np.log2(np.maximum(ratio, 1.0))))
 
 
-@_jit
-def _jacobian(fn, y, args):
+def _jacobian_of(fn, y, args):
     """The residuals and their Jacobian (m, p) with respect to the flat y (forward mode)."""
     flat, unravel = ravel_pytree(y)
 
@@ -313,6 +318,9 @@ def _jacobian(fn, y, args):
 
     J, r = jax.jacfwd(residual, has_aux=True)(flat)
     return r, J
+
+
+_jacobian = _jit(_jacobian_of)
 
 
 @_jit

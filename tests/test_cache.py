@@ -36,15 +36,26 @@ scene = dh.make_scene(
 image = dh.render(scene)
 loss, grad = dh.loss_and_grad(scene, image * 0.5, wrt=lambda s: s.materials.k_dr)
 jac = dh.derivative_images(scene, ["materials.red.k_dr"])
-result = fitting.fit(scene.set("materials.red.k_dr", 0.5), image, ["materials.red.k_dr"],
-                     max_steps=3, progress=False)
+# the fit as the command line runs it, its traced programs kept (diffhall/traced.py):
+# the traces of its Jacobian's body, none where the program was stored
+from diffhall import traced
+from fitting import _fit
+jacobian_of, fit_traces = _fit._jacobian_of, []
+def counting(*args, **kwargs):
+    fit_traces.append(1)
+    return jacobian_of(*args, **kwargs)
+_fit._jacobian_of = counting
+with traced.kept():
+    result = fitting.fit(scene.set("materials.red.k_dr", 0.5), image, ["materials.red.k_dr"],
+                         max_steps=3, progress=False)
+_fit._jacobian_of = jacobian_of
 np.savez(sys.argv[1], image=image, loss=loss, grad=grad,
          jac=np.asarray(jac["materials.red.k_dr"]), history=np.asarray(result.history),
          k_dr=np.asarray(result.params["materials.red.k_dr"]))
 from diffhall import cache
 print(json.dumps(dict(
     requests=events.count("/jax/compilation_cache/compile_requests_use_cache"),
-    hits=events.count("/jax/compilation_cache/cache_hits"),
+    hits=events.count("/jax/compilation_cache/cache_hits"), fit_traces=len(fit_traces),
     folder=str(cache.enabled_dir()) if cache.enabled_dir() else None)))
 """
 
@@ -125,10 +136,20 @@ def test_a_second_process_compiles_nothing_and_results_do_not_change(tmp_path):
     second, err = _python(WORK, env, tmp_path / "second.npz")
     # every program the second process needs, the first compiled and stored
     assert second["requests"] > 0 and second["hits"] == second["requests"], err
+    # and traced: the fit's Jacobian is the stored program, its ray tree not traced again
+    assert first["fit_traces"] >= 1 and second["fit_traces"] == 0, (first, second)
     a, b = (np.load(tmp_path / f"{n}.npz") for n in ("first", "second"))
     assert a.files == b.files and len(a.files) == 6
     for name in a.files:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    # a damaged traced program is traced again, with one warning, to the same result
+    (stored,) = _entries(folder / "traced")
+    stored.write_bytes(stored.read_bytes()[:100])
+    third, err = _python(WORK, env, tmp_path / "third.npz")
+    assert third["fit_traces"] >= 1 and len(_warnings(err)) == 1, err
+    c = np.load(tmp_path / "third.npz")
+    for name in a.files:
+        np.testing.assert_array_equal(a[name], c[name], err_msg=name)
 
 
 def _warnings(stderr: str) -> list[str]:
@@ -205,3 +226,31 @@ def test_a_render_reporting_progress_is_the_same_image_from_storable_programs(sc
     np.testing.assert_array_equal(image, dh.render(scene, tile_size=32))
     # the suite's own cache folder (conftest) holds the program of a group of tiles
     assert list(cache.enabled_dir().glob("jit__render_group-*-cache"))
+
+
+def test_a_kept_traced_program_gives_the_same_image(scene, monkeypatch):
+    """The command line's render through a traced program kept on disk
+    (diffhall/traced.py) is the image a plain render gives, and a process that has
+    forgotten it loads it from the file, without tracing it again."""
+    import jax
+
+    import diffhall as dh
+    from diffhall import traced
+
+    image = np.asarray(dh.render(scene))
+    with traced.kept():
+        kept = np.asarray(dh.render(scene))
+    np.testing.assert_array_equal(kept, image)
+
+    def no_export(*args, **kwargs):
+        raise AssertionError("traced again")
+
+    traced.forget()
+    monkeypatch.setattr(jax.export, "export", no_export)
+    with traced.kept():
+        loaded = np.asarray(dh.render(scene))
+    np.testing.assert_array_equal(loaded, image)
+    # outside kept(), nothing goes through the store
+    assert not traced.active()
+    monkeypatch.setattr(traced, "_store", no_export)
+    assert np.asarray(dh.render(scene.set("ambient.color", 0.2))).shape == image.shape
