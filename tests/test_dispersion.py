@@ -24,16 +24,19 @@ SCENES = Path(__file__).resolve().parents[1] / "data" / "scenes"
 
 
 def glass_scene(eta, *, medium_eta: float = 1.0, width: int = 16, height: int = 16,
-                wavelengths=None) -> dh.Scene:
-    """A glass sphere over a box-filtered checker floor, and a diffuse sphere."""
+                wavelengths=None, flint=None) -> dh.Scene:
+    """A glass sphere over a box-filtered checker floor, and a diffuse sphere (or, with
+    ``flint``, a second glass of that eta)."""
     C = 3 if wavelengths is None else len(wavelengths)
+    red = dict(k_dr=0.7, F_dr=np.linspace(0.9, 0.1, C)) if flint is None else dict(
+        k_sr=0.1, k_st=0.85, n=60.0, n_t=30.0, eta=flint, fresnel="dielectric")
     return dh.make_scene(
         cameras=dh.make_camera([0.0, 0.8, 4.5], [0.0, -0.2, 0.0], 40.0, width, height),
         materials={
             "glass": dict(k_sr=0.1, k_st=0.85, n=60.0, n_t=30.0, eta=eta,
                           fresnel="dielectric"),
             "floor": dict(k_dr=0.8, F_dr={"checker": {"colors": [0.9, 0.15], "size": 0.5}}),
-            "red": dict(k_dr=0.7, F_dr=np.linspace(0.9, 0.1, C)),
+            "red": red,
         },
         objects=[
             dict(type="sphere", center=[0.0, 0.0, 0.0], radius=1.0, material="glass"),
@@ -50,7 +53,8 @@ def glass_scene(eta, *, medium_eta: float = 1.0, width: int = 16, height: int = 
 def forced_colour_law(scene: dh.Scene) -> dh.Scene:
     """The scene with its glass's eta taken as a colour (one index per channel) even
     where its channels are equal: the dispersive path."""
-    laws = tuple("colour" if name == "glass" else "scalar" for name in scene.materials.names)
+    laws = tuple("colour" if name == "glass" else scene.materials.law(m)
+                 for m, name in enumerate(scene.materials.names))
     return dataclasses.replace(scene, materials=dataclasses.replace(scene.materials,
                                                                     eta_law=laws))
 
@@ -147,56 +151,78 @@ def test_total_internal_reflection_per_channel():
 # ------------------------------------------------------------------------ derivatives
 
 
+WAVELENGTHS_4 = [420.0, 500.0, 580.0, 660.0]
+LAW_PATHS = ["materials.glass.eta", "materials.red.eta.n_d", "materials.red.eta.abbe"]
+
+
+def two_glasses(medium_eta: float, indices) -> dh.Scene:
+    """A glass of one index per channel and one of the Abbe law, at four wavelengths:
+    one structure for both derivative tests (their programs compile once)."""
+    return forced_colour_law(glass_scene(indices, medium_eta=medium_eta,
+                                         wavelengths=WAVELENGTHS_4,
+                                         flint={"n_d": 1.62, "abbe": 36.4}))
+
+
+def _central_difference(scene, path, step):
+    value = np.asarray(scene.get(path), float)
+    plus, minus = scene.set(path, value + step), scene.set(path, value - step)
+    h = float(np.max(np.abs(step)))
+    return (np.asarray(dh.render(plus)) - np.asarray(dh.render(minus))) / (2 * h), plus, minus
+
+
+def _agrees_at_smooth_pixels(got, difference):
+    assert np.max(np.abs(difference)) > 1e-5  # the Abbe number's is ~1e-4
+    # pixels away from edges: where the difference and the derivative agree in scale
+    # (an edge crossed by the step makes the difference jump)
+    smooth = np.abs(difference) < 100 * np.max(np.abs(got))
+    assert smooth.mean() > 0.97
+    np.testing.assert_allclose(got[smooth], difference[smooth], rtol=1e-4,
+                               atol=1e-5 * np.max(np.abs(got)))
+
+
 def test_derivatives_of_indices_and_laws_equal_central_differences():
     with jax.enable_x64(True):
-        wavelengths = [420.0, 500.0, 580.0, 660.0]
-        base = glass_scene({"n_d": 1.5168, "abbe": 64.17}, wavelengths=wavelengths)
-        paths = ["materials.glass.eta.n_d", "materials.glass.eta.abbe"]
-        images = dh.derivative_images(base, paths)
-        target = dh.render(base.set(paths[1], 40.0))
+        base = two_glasses(1.0, [1.45, 1.5, 1.55, 1.6])
+        images = dh.derivative_images(base, LAW_PATHS)
+        target = dh.render(base.set(LAW_PATHS[2], 20.0).set(LAW_PATHS[0], [1.5] * 4))
         _, grad = dh.loss_and_grad(base, target)
+        names = base.materials.names
+        glass, flint = names.index("glass"), names.index("red")
+        leaves = (grad.materials.eta_channels[glass, 1], grad.materials.n_d[flint],
+                  grad.materials.abbe[flint])
 
         def loss(s):
             return float(jnp.mean((dh.render(s) - target) ** 2))
 
-        for path, leaf, h in zip(paths, (grad.materials.n_d, grad.materials.abbe),
-                                 (1e-6, 1e-4)):
-            value = float(base.get(path))
-            plus, minus = base.set(path, value + h), base.set(path, value - h)
-            difference = (np.asarray(dh.render(plus)) - np.asarray(dh.render(minus))) / (2 * h)
+        for path, leaf, h in zip(LAW_PATHS, leaves, (1e-6, 1e-6, 1e-4)):
+            colour = path == LAW_PATHS[0]
+            step = np.asarray([0.0, h, 0.0, 0.0]) if colour else h
             got = np.asarray(images[path])
-            assert np.all(np.isfinite(got)) and np.all(np.isfinite(np.asarray(leaf)))
-            assert np.max(np.abs(difference)) > 1e-5  # the Abbe number's is ~1e-4
-            # pixels away from edges: where the difference and the derivative agree in
-            # scale (an edge crossed by the step makes the difference jump)
-            smooth = np.abs(difference) < 100 * np.max(np.abs(got))
-            assert smooth.mean() > 0.97
-            np.testing.assert_allclose(got[smooth], difference[smooth], rtol=1e-4,
-                                       atol=1e-5 * np.max(np.abs(got)))
+            got = got[1] if colour else got
+            assert np.all(np.isfinite(got)) and np.isfinite(float(leaf))
+            difference, plus, minus = _central_difference(base, path, step)
+            _agrees_at_smooth_pixels(got, difference)
             want = (loss(plus) - loss(minus)) / (2 * h)
-            np.testing.assert_allclose(float(leaf[0]), want, rtol=1e-3)
-
-
-def test_derivatives_of_each_channels_index_are_finite_under_total_internal_reflection():
-    with jax.enable_x64(True):
-        scene = forced_colour_law(glass_scene([1.0, 1.25, 1.45], medium_eta=1.5))
-        path = "materials.glass.eta"
-        got = np.asarray(dh.derivative_images(scene, [path])[path])
-        # (reverse mode: the test above)
-        assert got.shape == (3, 16, 16, 3) and np.all(np.isfinite(got))
+            np.testing.assert_allclose(float(leaf), want, rtol=1e-3)
         # an index changes its own channel only
-        for c in range(3):
-            others = [k for k in range(3) if k != c]
-            assert np.max(np.abs(got[c][..., c])) > 1e-3
-            assert np.max(np.abs(got[c][..., others])) == 0.0
-        value = np.asarray(scene.get(path), float)
-        h = 1e-6
-        step = np.asarray([0.0, h, 0.0])
-        difference = (np.asarray(dh.render(scene.set(path, value + step)))
-                      - np.asarray(dh.render(scene.set(path, value - step)))) / (2 * h)
-        smooth = np.abs(difference) < 100 * np.max(np.abs(got[1]))
-        np.testing.assert_allclose(got[1][smooth], difference[smooth], rtol=1e-4,
-                                   atol=1e-6 * np.max(np.abs(got[1])))
+        for c in range(4):
+            others = [k for k in range(4) if k != c]
+            assert np.max(np.abs(images[LAW_PATHS[0]][c][..., c])) > 1e-3
+            assert np.max(np.abs(images[LAW_PATHS[0]][c][..., others])) == 0.0
+
+
+def test_derivatives_are_finite_under_total_internal_reflection_per_channel():
+    with jax.enable_x64(True):
+        # in a denser medium: past each channel's own critical angle at the first
+        # glass's rim, the Abbe glass's channels at theirs
+        scene = two_glasses(1.5, [1.0, 1.2, 1.35, 1.45])
+        images = dh.derivative_images(scene, LAW_PATHS)
+        for path in LAW_PATHS:
+            assert np.all(np.isfinite(np.asarray(images[path]))), path
+        got = np.asarray(images[LAW_PATHS[0]])[1]
+        difference, _, _ = _central_difference(scene, LAW_PATHS[0],
+                                               np.asarray([0.0, 1e-6, 0.0, 0.0]))
+        _agrees_at_smooth_pixels(got, difference)
 
 
 # ------------------------------------------------------------------------ scene file

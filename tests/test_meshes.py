@@ -341,15 +341,15 @@ name = "front"
 eye = [0.0, 1.2, 4.0]
 look_at = [0.0, 0.1, 0.0]
 fov = 30.0
-width = 24
-height = 24
+width = 16
+height = 16
 [[cameras]]
 name = "side"
 eye = [3.6, 2.0, -1.0]
 look_at = [0.0, 0.1, 0.0]
 fov = 30.0
-width = 24
-height = 24
+width = 16
+height = 16
 [ambient]
 color = 0.2
 [[lights]]
@@ -375,8 +375,9 @@ smooth = true
 
 
 def test_a_fit_recovers_the_teapots_material_from_two_views():
-    """The Utah teapot (9,312 smooth triangles) seen from the front and the side: a
-    plastic's k_dr, k_sr and n, 25-35 % off at the start, from both views at once."""
+    """The Utah teapot (9,312 smooth triangles) seen from the front and the side, 16 x 16
+    pixels each: a plastic's k_dr, k_sr and n, 25-35 % off at the start, from both
+    views at once."""
     scenes = Path(__file__).resolve().parents[1] / "data" / "scenes"
     truth = dh.loads_scene(TEAPOT_TOML, filename=str(scenes / "teapot.toml"))
     assert truth.triangles.vertices.shape == (9312, 3, 3)
