@@ -90,14 +90,14 @@ def channel_indices(materials, wavelengths: Float[Array, " C"]) -> Float[Array, 
     return out
 
 
-def law_values(eta, C: int, what: str) -> dict:
+def law_values(eta, C: int) -> dict:
     """A material's ``eta`` as given to :func:`diffhall.make_scene` (a number, a
     colour of C numbers, ``{"n_d", "abbe"}``, ``{"sellmeier": {"B", "C"}}`` or a
     name of :data:`GLASSES`), as the fields of :class:`diffhall.scene.Materials`:
     ``eta_law``, ``eta`` (its index at the d line, or the colour's mean), and
     ``eta_channels``, ``n_d``, ``abbe``, ``sellmeier_B``, ``sellmeier_C`` (placeholders
     where the law does not use them). A colour whose channels are all equal is the
-    scalar index. Raises ValueError (message without ``what``'s prefix) on a wrong
+    scalar index. Raises ValueError (a message without the key's name) on a wrong
     form."""
     out = dict(eta_law="scalar", n_d=1.0, abbe=1.0, sellmeier_B=np.zeros(3),
                sellmeier_C=np.zeros(3))

@@ -742,7 +742,7 @@ def make_scene(
                 raise SceneError(f"materials.{name}.kappa: only a conductor "
                                  "(fresnel = \"conductor\") has kappa")
             try:
-                law = law_values(spec["eta"], C, f"materials.{name}.eta")
+                law = law_values(spec["eta"], C)
             except ValueError as err:
                 raise SceneError(f"materials.{name}.eta: {err}") from None
             cols["eta"][-1] = law["eta"]
