@@ -20,12 +20,19 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Bool, Float, Int
 
+from . import bvh
+from .bvh import Hierarchy
 from .fusion_barrier import fusion_barrier
 from .safe import dot, safe_div, safe_normalize, safe_sqrt
 from .vec import Vec3, cross, select
 
 # Secondary and shadow rays start this far off the surface (docs/model.md).
 RAY_OFFSET = 1e-4
+
+IN_PLANE = 1e-5
+"""A ray whose direction is within this angle (radians, roughly) of a triangle's
+plane misses it: there its root is rounding, and so it is for a triangle whose
+corners lie on a line (docs/model.md)."""
 
 
 @dataclasses.dataclass
@@ -45,6 +52,8 @@ class Primitives:
     edge1: Vec3  # v1 - v0 (the corners run counter-clockwise seen from outside)
     edge2: Vec3  # v2 - v0
     corner_normals: tuple[Vec3, Vec3, Vec3]  # the shading normals at v0, v1, v2
+    sphere_tree: Hierarchy | None = None  # static: the spheres' hierarchy, if searched so
+    triangle_tree: Hierarchy | None = None  # static: the triangles' hierarchy, if so
 
     @property
     def n_spheres(self) -> int:
@@ -64,14 +73,17 @@ class Primitives:
 
 jax.tree_util.register_dataclass(
     Primitives, data_fields=["center", "radius", "point", "normal", "u_axis", "corner",
-                             "edge1", "edge2", "corner_normals"], meta_fields=[])
+                             "edge1", "edge2", "corner_normals"],
+    meta_fields=["sphere_tree", "triangle_tree"])
 
 
 def make_primitives(center, radius, point, normal, u_axis=None, vertices=None,
-                    normals=None) -> Primitives:
+                    normals=None, sphere_tree=None, triangle_tree=None) -> Primitives:
     """:class:`Primitives` from arrays (S, 3), (S,), (P, 3), (P, 3), (P, 3), and the
     triangles' corners (T, 3, 3) and shading normals there (T, 3, 3; default: each
-    triangle's geometric normal); the normals are normalised here."""
+    triangle's geometric normal); the normals are normalised here. ``sphere_tree``,
+    ``triangle_tree``: :class:`~diffhall.bvh.Hierarchy` of each kind, or None for
+    brute force."""
     point = jnp.asarray(point)
     u_axis = jnp.zeros_like(point) if u_axis is None else u_axis
     vertices = jnp.zeros((0, 3, 3), point.dtype) if vertices is None else jnp.asarray(vertices)
@@ -85,7 +97,7 @@ def make_primitives(center, radius, point, normal, u_axis=None, vertices=None,
         corner_normals = tuple(safe_normalize(Vec3.of(normals[:, k])) for k in range(3))
     return Primitives(Vec3.of(center), jnp.asarray(radius), Vec3.of(point),
                       safe_normalize(Vec3.of(normal)), Vec3.of(u_axis), v0, e1, e2,
-                      corner_normals)
+                      corner_normals, sphere_tree, triangle_tree)
 
 
 def primitives(scene) -> Primitives:
@@ -94,7 +106,8 @@ def primitives(scene) -> Primitives:
     return make_primitives(scene.spheres.center, scene.spheres.radius, scene.planes.point,
                            scene.planes.normal, scene.planes.u_axis,
                            None if tri is None else tri.placed_vertices(),
-                           None if tri is None else tri.shading_normals())
+                           None if tri is None else tri.shading_normals(),
+                           scene.spheres.hierarchy, None if tri is None else tri.hierarchy)
 
 
 def sphere_roots(o: Vec3, d: Vec3, center: Vec3, radius: Array) -> tuple[Array, Array, Array]:
@@ -117,16 +130,20 @@ def triangle_root(o: Vec3, d: Vec3, v0: Vec3, e1: Vec3, e2: Vec3
                   ) -> tuple[Array, Array, Array, Array]:
     """The root t of o + t d on the triangle (v0, v0 + e1, v0 + e2), its barycentric
     coordinates (b1, b2) towards v1 and v2, and whether it lies on the triangle, edges
-    included (Möller and Trumbore's solution; either face, d not in its plane)."""
+    included (Möller and Trumbore's solution; either face, for unit d not within
+    ``IN_PLANE`` of its plane)."""
     p = cross(d, e2)
     det = dot(e1, p)
+    # det = d·(e2 × e1): below IN_PLANE |e1| |e2| it is rounding, and so is t (a ray
+    # along an edge, a triangle of three corners on a line)
+    in_plane = det * det <= IN_PLANE**2 * (dot(e1, e1) * dot(e2, e2))
     inv = safe_div(jnp.ones_like(det), det)
     s = o - v0
     b1 = dot(s, p) * inv
     q = cross(s, e1)
     b2 = dot(d, q) * inv
     t = dot(e2, q) * inv
-    ok = (det != 0) & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1)
+    ok = ~in_plane & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1)
     return t, b1, b2, ok
 
 
@@ -135,26 +152,54 @@ def _against_objects(v: Vec3) -> Vec3:
     return Vec3(v.x[..., None], v.y[..., None], v.z[..., None])
 
 
+def _sphere_first_root(o: Vec3, d: Vec3, center: Vec3, radius: Array) -> Array:
+    """A sphere's nearest root at t > 0 (its far side from inside), inf if none."""
+    t0, t1, ok = sphere_roots(o, d, center, radius)
+    # the near root if it lies ahead, else the far one (a ray inside the sphere)
+    t = jnp.where(t0 > 0, t0, t1)
+    return jnp.where(ok & (t > 0), t, jnp.inf)
+
+
+def _triangle_first_root(o: Vec3, d: Vec3, v0: Vec3, e1: Vec3, e2: Vec3) -> Array:
+    """A triangle's root at t > 0 (either face), inf if none."""
+    t, _, _, ok = triangle_root(o, d, v0, e1, e2)
+    return jnp.where(ok & (t > 0), t, jnp.inf)
+
+
+def _sphere_crossings(o: Vec3, d: Vec3, center: Vec3, radius: Array, t_max: Array) -> Array:
+    """How often (0, 1 or 2) a ray crosses a sphere strictly between 0 and t_max."""
+    t0, t1, ok = sphere_roots(o, d, center, radius)
+    # a tangent ray (disc = 0) touches without crossing
+    ok = ok & (t1 > t0)
+    return sum((ok & (t > 0) & (t < t_max)).astype(t_max.dtype) for t in (t0, t1))
+
+
+def _triangle_crossings(o: Vec3, d: Vec3, v0: Vec3, e1: Vec3, e2: Vec3, t_max: Array) -> Array:
+    """Whether (1) or not (0) a ray crosses a triangle strictly between 0 and t_max."""
+    t, _, _, ok = triangle_root(o, d, v0, e1, e2)
+    return (ok & (t > 0) & (t < t_max)).astype(t_max.dtype)
+
+
 def _first_roots_by_kind(prims: Primitives, o: Vec3, d: Vec3) -> tuple[Array, ...]:
     """Every sphere's, plane's and triangle's nearest root at t > 0 along each ray (a
     sphere's far side from inside), inf where there is none: arrays (..., S), (..., P)
-    and (..., T). An empty kind has one column of inf."""
+    and (..., T). An empty kind has one column of inf; a kind searched through its
+    hierarchy is None."""
     o, d = _against_objects(o), _against_objects(d)
-    t0, t1, ok = sphere_roots(o, d, prims.center, prims.radius)
-    # the near root if it lies ahead, else the far one (a ray inside the sphere)
-    t_sphere = jnp.where(t0 > 0, t0, t1)
-    t_sphere = jnp.where(ok & (t_sphere > 0), t_sphere, jnp.inf)
     t_plane, ok = plane_root(o, d, prims.point, prims.normal)
     t_plane = jnp.where(ok & (t_plane > 0), t_plane, jnp.inf)
+    t_sphere = (None if prims.sphere_tree is not None
+                else _sphere_first_root(o, d, prims.center, prims.radius))
     kinds = [t_sphere, t_plane]
-    if prims.corner.x.shape[0]:
-        t_tri, _, _, ok = triangle_root(o, d, prims.corner, prims.edge1, prims.edge2)
-        kinds.append(jnp.where(ok & (t_tri > 0), t_tri, jnp.inf))
+    if prims.triangle_tree is not None:
+        kinds.append(None)
+    elif prims.corner.x.shape[0]:
+        kinds.append(_triangle_first_root(o, d, prims.corner, prims.edge1, prims.edge2))
     else:
         kinds.append(t_plane[..., :0])
-    shape = jnp.broadcast_shapes(*(t.shape[:-1] for t in kinds))
-    return tuple(jnp.full((*shape, 1), jnp.inf, t.dtype) if t.shape[-1] == 0 else t
-                 for t in kinds)
+    shape = jnp.broadcast_shapes(*(t.shape[:-1] for t in kinds if t is not None))
+    return tuple(None if t is None else jnp.full((*shape, 1), jnp.inf, t.dtype)
+                 if t.shape[-1] == 0 else t for t in kinds)
 
 
 def first_roots(prims: Primitives, o: Vec3, d: Vec3) -> Array:
@@ -219,14 +264,19 @@ def nearest_hit(prims: Primitives, o: Vec3, d: Vec3) -> Hit:
     kinds = (prims.n_spheres, prims.n_planes,
              prims.n_objects - prims.n_spheres - prims.n_planes)
     first = (0, kinds[0], kinds[0] + kinds[1])
-    t_best = jnp.full(roots[0].shape[:-1], jnp.inf, roots[0].dtype)
+    shape = jnp.broadcast_shapes(o.x.shape, d.x.shape)
+    t_best = jnp.full(shape, jnp.inf, prims.point.x.dtype)
     index = jnp.full(t_best.shape, -1)
-    for t_kind, offset, n in zip(roots, first, kinds):
+    searched = _searched_nearest(stop(prims), stop(o), stop(d))
+    for kind, (t_kind, offset, n) in enumerate(zip(roots, first, kinds)):
         if not n and offset:  # no object of the kind (the first kind's inf column stays)
             continue
-        best = jnp.min(t_kind, axis=-1)
+        if t_kind is None:
+            best, arg = searched[kind]
+        else:
+            best, arg = jnp.min(t_kind, axis=-1), offset + jnp.argmin(t_kind, axis=-1)
         closer = best < t_best
-        index = jnp.where(closer, offset + jnp.argmin(t_kind, axis=-1), index)
+        index = jnp.where(closer, arg, index)
         t_best = jnp.minimum(best, t_best)
     hit = t_best < jnp.inf
     index = jnp.where(hit, index, -1)
@@ -256,6 +306,78 @@ def nearest_hit(prims: Primitives, o: Vec3, d: Vec3) -> Hit:
     none = Vec3(zero, zero, zero)
     N_out, N_shading = (select(index >= 0, N, none) for N in (N_out, N_shading))
     return Hit(hit, t, index, P, N_out, N_shading, at)
+
+
+def _rays(o: Vec3, d: Vec3) -> tuple[Array, Array, tuple]:
+    """Rays as arrays (N, 3) of origins and directions, and their batch shape."""
+    shape = jnp.broadcast_shapes(o.x.shape, d.x.shape)
+    flat = lambda v: jnp.stack([jnp.broadcast_to(c, shape).reshape(-1)  # noqa: E731
+                                for c in (v.x, v.y, v.z)], axis=-1)
+    return flat(o), flat(d), shape
+
+
+def _sphere_rows(prims: Primitives) -> tuple[Array, Array, Array]:
+    """The spheres' rows (S, 4), centre and radius, and their boxes (S, 3) twice."""
+    c, r = prims.center.array(), prims.radius
+    r3 = jnp.abs(r)[:, None]
+    return jnp.concatenate([c, r[:, None]], axis=1), c - r3, c + r3
+
+
+def _triangle_rows(prims: Primitives) -> tuple[Array, Array, Array]:
+    """The triangles' rows (T, 9), v0, e1 and e2, and their boxes (T, 3) twice."""
+    v0, e1, e2 = prims.corner.array(), prims.edge1.array(), prims.edge2.array()
+    corners = jnp.stack([v0, v0 + e1, v0 + e2], axis=1)
+    return jnp.concatenate([v0, e1, e2], axis=1), corners.min(axis=1), corners.max(axis=1)
+
+
+def _sphere_leaf_roots(rows: Array, ids: Array, o: Array, d: Array) -> Array:
+    t = _sphere_first_root(Vec3.of(o), Vec3.of(d), Vec3.of(rows[:, :3]), rows[:, 3])
+    return jnp.where(ids >= 0, t, jnp.inf)
+
+
+def _triangle_leaf_roots(rows: Array, ids: Array, o: Array, d: Array) -> Array:
+    t = _triangle_first_root(Vec3.of(o), Vec3.of(d), Vec3.of(rows[:, :3]),
+                             Vec3.of(rows[:, 3:6]), Vec3.of(rows[:, 6:]))
+    return jnp.where(ids >= 0, t, jnp.inf)
+
+
+def _sphere_leaf_crossings(rows: Array, o: Array, d: Array, t_max: Array) -> Array:
+    return _sphere_crossings(Vec3.of(o), Vec3.of(d), Vec3.of(rows[:, :3]), rows[:, 3], t_max)
+
+
+def _triangle_leaf_crossings(rows: Array, o: Array, d: Array, t_max: Array) -> Array:
+    return _triangle_crossings(Vec3.of(o), Vec3.of(d), Vec3.of(rows[:, :3]),
+                               Vec3.of(rows[:, 3:6]), Vec3.of(rows[:, 6:]), t_max)
+
+
+_SEARCHED = (  # per kind searched through a hierarchy: its rows, width, leaf tests
+    (0, "sphere_tree", _sphere_rows, 4, _sphere_leaf_roots, _sphere_leaf_crossings),
+    (2, "triangle_tree", _triangle_rows, 9, _triangle_leaf_roots, _triangle_leaf_crossings),
+)
+
+
+def _first_object(prims: Primitives, kind: int) -> int:
+    """The object number of a kind's first primitive."""
+    return (0, prims.n_spheres, prims.n_spheres + prims.n_planes)[kind]
+
+
+def _searched_nearest(prims: Primitives, o: Vec3, d: Vec3) -> dict:
+    """Per kind searched through its hierarchy (0 spheres, 2 triangles), each ray's
+    nearest root and its object, (t, index) as :func:`nearest_hit` finds them by brute
+    force (inf and -1 where none)."""
+    out = {}
+    o_rows, d_rows, shape = _rays(o, d)
+    for kind, field, rows_of, width, roots, _ in _SEARCHED:
+        h = getattr(prims, field)
+        if h is None:
+            continue
+        rows, lo, hi = rows_of(prims)
+        offset = _first_object(prims, kind)
+        ids = np.where(h.order >= 0, h.order + offset, -1)
+        table = bvh.node_table(h, lo, hi, bvh.in_slots(h, rows), ids)
+        t, i = bvh.nearest(h, table, width, roots, o_rows, d_rows)
+        out[kind] = t.reshape(shape), i.reshape(shape)
+    return out
 
 
 def barycentric(P: Vec3, v0: Vec3, e1: Vec3, e2: Vec3) -> tuple[Array, Array]:
@@ -389,28 +511,72 @@ def _hit_distance_jvp(kinds, primals, tangents):
 _hit_distance.defjvp(_hit_distance_jvp, symbolic_zeros=True)
 
 
-def surface_crossings(prims: Primitives, o: Vec3, d: Vec3, t_max: Array) -> Array:
+def surface_crossings(prims: Primitives, o: Vec3, d: Vec3, t_max: Array,
+                      searched: bool = True) -> Array:
     """How often (0, 1 or 2) each ray crosses each object's surface strictly between 0
     and t_max (which may be inf), as floats (objects, ...): objects lead, so that the
     product over them reads contiguous rows. A ray through an edge shared by two
-    triangles crosses both."""
+    triangles crosses both. ``searched=False``: the kinds that have a hierarchy are
+    left out (no rows for them)."""
     o, d = _leading_objects(o), _leading_objects(d)
     t_max = t_max[None]
     column = lambda a: a.reshape(-1, *(1,) * (t_max.ndim - 1))  # noqa: E731
     per_object = lambda v: Vec3(*map(column, v))  # noqa: E731
-    t0, t1, ok = sphere_roots(o, d, per_object(prims.center), column(prims.radius))
-    # a tangent ray (disc = 0) touches without crossing
-    ok = ok & (t1 > t0)
-    dtype = t_max.dtype
-    spheres = sum((ok & (t > 0) & (t < t_max)).astype(dtype) for t in (t0, t1))
+    kinds = []
+    if searched or prims.sphere_tree is None:
+        kinds.append(_sphere_crossings(o, d, per_object(prims.center), column(prims.radius),
+                                       t_max))
     t, ok = plane_root(o, d, per_object(prims.point), per_object(prims.normal))
-    kinds = [spheres, (ok & (t > 0) & (t < t_max)).astype(dtype)]
-    if prims.corner.x.shape[0]:
-        t, _, _, ok = triangle_root(o, d, per_object(prims.corner), per_object(prims.edge1),
-                                    per_object(prims.edge2))
-        kinds.append((ok & (t > 0) & (t < t_max)).astype(dtype))
+    kinds.append((ok & (t > 0) & (t < t_max)).astype(t_max.dtype))
+    if prims.corner.x.shape[0] and (searched or prims.triangle_tree is None):
+        kinds.append(_triangle_crossings(o, d, per_object(prims.corner),
+                                         per_object(prims.edge1), per_object(prims.edge2),
+                                         t_max))
     shape = jnp.broadcast_shapes(*(k.shape[1:] for k in kinds))
     return jnp.concatenate([jnp.broadcast_to(k, (k.shape[0], *shape)) for k in kinds], axis=0)
+
+
+def crossings_by_group(prims: Primitives, o: Vec3, d: Vec3, t_max: Array,
+                       group_of: np.ndarray, n_groups: int,
+                       opaque: Array | None = None) -> Array:
+    """How often each ray crosses the surfaces of each group's objects strictly
+    between 0 and t_max, as floats (groups, ...); ``group_of`` (objects,) is each
+    object's group (static). ``opaque`` (groups,), for the kinds searched through a
+    hierarchy: the groups whose crossing makes the shadow factor 0; a ray that has
+    crossed them twice is followed no further (:func:`diffhall.bvh.crossings`)."""
+    group_of = np.asarray(group_of)
+    n_s, n_p = prims.n_spheres, prims.n_planes
+    tested = np.ones(len(group_of), bool)  # the objects tested by brute force
+    if prims.sphere_tree is not None:
+        tested[:n_s] = False
+    if prims.triangle_tree is not None:
+        tested[n_s + n_p:] = False
+    counts = surface_crossings(prims, o, d, t_max, searched=False)
+    tested_groups = group_of[tested]
+    identity = n_groups == len(group_of) and (group_of == np.arange(n_groups)).all()
+    if not (identity and tested.all()):
+        members = (np.arange(n_groups)[:, None] == tested_groups[None, :])
+        counts = jnp.tensordot(jnp.asarray(members.astype(counts.dtype)), counts, axes=1)
+    if tested.all():
+        return counts
+    if opaque is None:
+        opaque = jnp.zeros(n_groups, bool)
+    opaque = opaque.astype(counts.dtype)
+    o_rows, d_rows, shape = _rays(o, d)
+    t_rows = jnp.broadcast_to(t_max, shape).reshape(-1)
+    for kind, field, rows_of, width, _, leaf_crossings in _SEARCHED:
+        h = getattr(prims, field)
+        if h is None:
+            continue
+        rows, lo, hi = rows_of(prims)
+        offset = _first_object(prims, kind)
+        n = rows.shape[0]
+        ids = np.where(h.order >= 0, group_of[offset:offset + n][np.maximum(h.order, 0)], -1)
+        table = bvh.node_table(h, lo, hi, bvh.in_slots(h, rows), ids)
+        found = bvh.crossings(h, table, width, leaf_crossings, o_rows, d_rows, t_rows,
+                              n_groups, opaque)
+        counts = counts + found.T.reshape(n_groups, *shape)
+    return counts
 
 
 def _leading_objects(v: Vec3) -> Vec3:

@@ -60,7 +60,7 @@ from .vec import Vec3
 
 def material_probes(table: dict, like: Array) -> dict:
     """Zeros per ray for each value of :func:`material_table` (its structure, each
-    leaf ``like``'s shape; the shadow factor's ``k_st_F_st`` per object and ray).
+    leaf ``like``'s shape; the shadow factor's ``k_st_F_st`` per material and ray).
     Added where a node reads those values, their cotangents are the per-ray cotangents
     of what the node read: reverse mode then sums them per object once for all nodes
     (:func:`probe_sums`) instead of once per node."""
@@ -99,7 +99,7 @@ class _Forward(NamedTuple):
     """What the forward scan carries: buffers with one slot per node, written in place."""
 
     records: dict  # each node's record (and one slot, never written, for a leaf's children)
-    counts: list  # each node's shadow rays' crossing counts, per light (objects, rays)
+    counts: list  # each node's shadow rays' crossing counts, per light (materials, rays)
     image: tuple  # the colour accumulated so far
 
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import cache
+from . import bvh, cache
 from .dispersion import DISPERSIVE_LAWS, law_values
 from .metals import METALS, RGB_WAVELENGTHS_NM, metal_index
 from .safe import safe_div
@@ -162,6 +162,8 @@ class Spheres(eqx.Module):
     center: Float[Array, "S 3"]  # sphere centres
     radius: Float[Array, " S"]  # sphere radii
     material: tuple[int, ...] = eqx.field(static=True)  # material index of each sphere
+    # the spheres' bounding volume hierarchy, where there are enough of them
+    hierarchy: bvh.Hierarchy | None = eqx.field(static=True, default=None)
 
 
 class Planes(eqx.Module):
@@ -190,6 +192,8 @@ class Triangles(eqx.Module):
     translate: Float[Array, "K 3"] | None = None  # per mesh: where its origin goes
     scale: Float[Array, "K 3"] | None = None  # per mesh: its scale along x, y, z (first)
     rotate: Float[Array, "K 3"] | None = None  # per mesh: degrees about x, then y, then z
+    # the triangles' bounding volume hierarchy, where there are enough of them
+    hierarchy: bvh.Hierarchy | None = eqx.field(static=True, default=None)
 
     def mesh_of(self) -> np.ndarray:
         """The mesh (0 .. K - 1) each triangle belongs to."""
@@ -855,6 +859,8 @@ def make_scene(
             center=_array(np.asarray(sph_c, dtype=float).reshape(-1, 3)),
             radius=_array(np.asarray(sph_r, dtype=float).reshape(-1)),
             material=tuple(sph_m),
+            hierarchy=(bvh.build(np.asarray(sph_c, dtype=float).reshape(-1, 3))
+                       if len(sph_m) >= bvh.MIN_PRIMITIVES else None),
         ),
         planes=Planes(
             point=_array(np.asarray(pl_p, dtype=float).reshape(-1, 3)),
@@ -871,14 +877,24 @@ def make_scene(
         objects=tuple(order),
         textures=tuple(textures),
         environment=environment,
-        triangles=None if not tri_counts else Triangles(
+        triangles=None if not tri_counts else _with_hierarchy(Triangles(
             vertices=_array(np.concatenate(tri_v).reshape(-1, 3, 3)),
             normals=_array(np.concatenate(tri_n).reshape(-1, 3, 3)),
             material=tuple(tri_m), smooth=tuple(tri_smooth), counts=tuple(tri_counts),
             sources=tuple(tri_sources),
-            **{k: _array(np.asarray(v, dtype=float).reshape(-1, 3)) for k, v in tri_place.items()}),
+            **{k: _array(np.asarray(v, dtype=float).reshape(-1, 3))
+               for k, v in tri_place.items()})),
         wavelengths=None if wavelengths is None else _array(np.asarray(wavelengths, float)),
     )
+
+
+def _with_hierarchy(triangles: Triangles) -> Triangles:
+    """The triangles with their hierarchy, built from where they are placed, where
+    there are enough of them to be searched so."""
+    if len(triangles.material) < bvh.MIN_PRIMITIVES:
+        return triangles
+    centres = np.asarray(triangles.placed_vertices(), dtype=float).mean(axis=1)
+    return dataclasses.replace(triangles, hierarchy=bvh.build(centres))
 
 
 _WARNED: set[str] = set()

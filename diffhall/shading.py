@@ -15,6 +15,7 @@ the rays (see :mod:`diffhall.vec` and :mod:`diffhall.fusion_barrier`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -26,11 +27,11 @@ from . import hall, textures
 from .fusion_barrier import fusion_barrier
 from .intersect import (
     Primitives,
+    crossings_by_group,
     gather_by_object,
     nearest_hit,
     object_flags,
     offset_origin,
-    surface_crossings,
 )
 from .safe import (
     dot,
@@ -99,6 +100,8 @@ class ObjectMaterials:
     checker_box: np.ndarray  # the checker is box-filtered over the footprint
     images: dict[str, np.ndarray]  # per image field, each object's texture (-1: none)
     curvature: Array  # each object's curvature seen from outside (1/radius, flat 0)
+    material_of: np.ndarray  # static: each object's material (O,)
+    k_st_F_st: tuple  # the shadow factor's k_st F_st per material, C arrays (M,)
 
 
 def object_materials(scene: Scene) -> ObjectMaterials:
@@ -116,10 +119,13 @@ def object_materials(scene: Scene) -> ObjectMaterials:
 
     images = {f: each_object(lambda k, f=f: m.image(f, k)) for f in IMAGE_FIELDS}
     F_sr, F_st = per_object(m.F_sr), per_object(m.F_st)
+    shadow_F_st = m.F_st
     for texture in sorted(set(images["F_st"].tolist()) - {-1}):
         # what shadow rays crossing the object see: the image's mean colour, without
         # a derivative (docs/model.md)
         mean = jax.lax.stop_gradient(scene.textures[texture].texels.mean(axis=(0, 1)))
+        uses = np.asarray([m.image("F_st", k) == texture for k in range(n_materials)])
+        shadow_F_st = jnp.where(uses[:, None], mean, shadow_F_st)
         uses = np.asarray(images["F_st"]) == texture
         F_st = jnp.where(uses[:, None], mean, F_st)
     radius = scene.spheres.radius
@@ -139,7 +145,8 @@ def object_materials(scene: Scene) -> ObjectMaterials:
         conductor=each_object(lambda k: m.fresnel(k) == "conductor"),
         eta_channels=as_colour(per_object(m.eta_channels)), kappa=as_colour(per_object(m.kappa)),
         checker_box=each_object(lambda k: m.checker[k] and m.checker_box[k]), images=images,
-        curvature=curvature,
+        curvature=curvature, material_of=material_of,
+        k_st_F_st=as_colour(m.k_st[:, None] * shadow_F_st),
     )
 
 
@@ -380,13 +387,13 @@ where the checker is box-filtered, and none where it is point-sampled)."""
 
 
 def material_table(mats: ObjectMaterials) -> dict:
-    """The per-object values a node reads from the materials: the ``PROBED`` fields
+    """The values a node reads from the materials: the ``PROBED`` fields per object
     (arrays (O,), colours tuples of them) and ``k_st_F_st``, the shadow factor's
-    colour per object (a colour of arrays (O,))."""
+    colour per material (a colour of arrays (M,))."""
     # a scene without a metal reads no conductor index: no probes for it either
     fields = PROBED if any(mats.conductor) else PROBED[:-len(CONDUCTOR_PROBED)]
     table = {f: getattr(mats, f) for f in fields}
-    table["k_st_F_st"] = tuple(mats.k_st * F for F in mats.F_st)
+    table["k_st_F_st"] = mats.k_st_F_st
     return table
 
 
@@ -400,55 +407,77 @@ def light_direction(position: Float[Array, " 4"], P: Vec3) -> tuple[Vec3, Array]
     return L, dist
 
 
-def crossing_counts(prims: Primitives, P: Vec3, N: Vec3, L: Vec3, dist: Array) -> Array:
-    """How often (0, 1 or 2) the shadow ray from P towards the light crosses each
-    object's surface strictly before the light: floats (objects, N), no derivative."""
+def crossing_counts(prims: Primitives, mats: ObjectMaterials, P: Vec3, N: Vec3, L: Vec3,
+                    dist: Array) -> Array:
+    """How often the shadow ray from P towards the light crosses the surfaces of each
+    material's objects strictly before the light: floats (materials, N), no
+    derivative."""
     o = jax.lax.stop_gradient(offset_origin(P, N, L))
     L = jax.lax.stop_gradient(L)
-    return surface_crossings(prims, o, L, dist)
+    n_materials = mats.k_st_F_st[0].shape[0]
+    opaque = jax.lax.stop_gradient(
+        jnp.all(jnp.stack([kF == 0 for kF in mats.k_st_F_st]), axis=0))
+    return crossings_by_group(prims, o, L, dist, mats.material_of, n_materials, opaque)
 
 
-def shadow_factor(counts: Array, k_st_F_st: tuple) -> tuple:
+def one_object_per_material(mats: ObjectMaterials) -> bool:
+    """Whether object k has material k, for every object (a shadow ray then crosses
+    each material at most twice)."""
+    return (len(mats.material_of) == mats.k_st_F_st[0].shape[0]
+            and bool((mats.material_of == np.arange(len(mats.material_of))).all()))
+
+
+def shadow_factor(counts: Array, k_st_F_st: tuple, few: bool = False) -> tuple:
     """S_j: the product of k_st F_st over every crossing strictly between P and the
-    light, from :func:`crossing_counts` (objects, N). ``k_st_F_st`` is a colour of
-    arrays (objects, N) or (objects, 1), each object's factor (per ray, or for every
-    ray); returns a colour per ray."""
-    return tuple(_crossed_product(counts, x) for x in k_st_F_st)
+    light, from :func:`crossing_counts` (materials, N). ``k_st_F_st`` is a colour of
+    arrays (materials, N) or (materials, 1), each material's factor (per ray, or for
+    every ray); returns a colour per ray. ``few``: no count exceeds 2 (each material
+    is on one object)."""
+    return tuple(_crossed_product(few, counts, x) for x in k_st_F_st)
 
 
-def _crossed_factors(counts: Array, x: Array) -> Array:
-    """x^counts per object and ray, for counts 0, 1 or 2."""
-    return jnp.where(counts > 1.5, x * x, jnp.where(counts > 0.5, x, 1.0))
+def _crossed_factors(few: bool, counts: Array, x: Array) -> tuple[Array, Array]:
+    """x^counts per material and ray, and its derivative in x, counts x^(counts - 1)
+    (counts are whole numbers; 0^0 = 1)."""
+    once = counts > 0.5
+    twice = counts > 1.5
+    if few:  # counts 0, 1 or 2: products, no powers
+        return (jnp.where(twice, x * x, jnp.where(once, x, 1.0)),
+                jnp.where(twice, 2.0 * x, jnp.where(once, 1.0, 0.0)))
+    c = jnp.round(counts).astype(jnp.int32)
+    below = jax.lax.pow(x, jnp.maximum(c - 1, 0))
+    return jnp.where(once, below * x, 1.0), jnp.where(once, counts * below, 0.0)
 
 
-@jax.custom_jvp
-def _crossed_product(counts: Array, x: Array) -> Array:
-    """The product over the objects (axis 0) of x^counts, per ray.
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _crossed_product(few: bool, counts: Array, x: Array) -> Array:
+    """The product over the materials (axis 0) of x^counts, per ray.
 
     Its JVP is written out: each ray's partial derivatives are stored once and
-    combined with tangents by a multiply-add per object; JAX's own rule for a product
-    differentiates a tree of pairwise products, per tangent and in its transpose."""
-    return jnp.prod(_crossed_factors(counts, x), axis=0)
+    combined with tangents by a multiply-add per material; JAX's own rule for a
+    product differentiates a tree of pairwise products, per tangent and in its
+    transpose."""
+    return jnp.prod(_crossed_factors(few, counts, x)[0], axis=0)
 
 
-def _crossed_product_jvp(primals, tangents):
+def _crossed_product_jvp(few, primals, tangents):
     counts, x = primals
     _, dx = tangents
-    f = _crossed_factors(counts, x)
+    f, slope = _crossed_factors(few, counts, x)
     S = jnp.prod(f, axis=0)
     if isinstance(dx, SymbolicZero):
         return S, jnp.zeros_like(S)
-    # d S / d f_o is the product of the other objects' factors: S / f_o where f_o != 0;
-    # where f_o is the only zero factor, the product of the non-zero ones; else 0
+    # d S / d f_m is the product of the other materials' factors: S / f_m where
+    # f_m != 0; where f_m is the only zero factor, the product of the non-zero ones;
+    # else 0
     zero = f == 0
     n_zero = jnp.sum(zero.astype(x.dtype), axis=0)
     nonzero_product = jnp.prod(jnp.where(zero, 1.0, f), axis=0)
     others = jnp.where(zero, jnp.where(n_zero < 1.5, nonzero_product, 0.0),
                        jnp.where(n_zero < 0.5, nonzero_product, 0.0) / jnp.where(zero, 1.0, f))
-    slope = jnp.where(counts > 1.5, 2.0 * x, jnp.where(counts > 0.5, 1.0, 0.0))
     partials = fusion_barrier(others * slope, S)
     if all(n == 1 for n in dx.shape[1:]):
-        # one tangent per object for every ray: a product with the partials' matrix
+        # one tangent per material for every ray: a product with the partials' matrix
         # (jacfwd's batched tangents make it a matrix product)
         return S, jnp.tensordot(dx.reshape(-1), partials, axes=1)
     return S, jnp.sum(partials * dx, axis=0)
@@ -519,11 +548,12 @@ def local_terms(scene: Scene, prims: Primitives, mats: ObjectMaterials, s: Surfa
     Also returns each light's :func:`crossing_counts`; given as ``counts`` (from an
     earlier pass over the same rays) they are not computed again. ``probes``: as in
     :func:`surface_at`, for the shadow factor's k_st F_st."""
-    # per object (objects, 1): broadcast against the rays' counts where they are read
+    # per material (materials, 1): broadcast against the rays' counts where they are read
     k_st_F_st = tuple(kF.reshape(-1, *(1,) * s.t.ndim)
                       for kF in material_table(mats)["k_st_F_st"])
     if probes is not None:
         k_st_F_st = tuple(map(jnp.add, k_st_F_st, probes["k_st_F_st"]))
+    few = one_object_per_material(mats)
     beta = s.eta_far / s.eta_near
     out = {"ambient": channels(hall.ambient, s.k_dr, as_colour(scene.ambient), s.F_dr)}
     lit = {k: [] for k in ("diffuse", "specular_reflection", "specular_transmission")}
@@ -533,11 +563,11 @@ def local_terms(scene: Scene, prims: Primitives, mats: ObjectMaterials, s: Surfa
         if counts is None:
             # stored: reverse mode then reads them instead of re-running every crossing
             # test in each of the shadow product's transposes
-            crossed = fusion_barrier(crossing_counts(prims, s.P, s.N, L, dist), s.t)
+            crossed = fusion_barrier(crossing_counts(prims, mats, s.P, s.N, L, dist), s.t)
         else:
             crossed = counts[j]
         used.append(crossed)
-        S = fusion_barrier(shadow_factor(crossed, k_st_F_st), s.t)
+        S = fusion_barrier(shadow_factor(crossed, k_st_F_st, few), s.t)
         I_l = as_colour(colour)
         lit["diffuse"].append(channels(hall.diffuse, s.k_dr, I_l, s.F_dr, S, s.N, L))
         g_r, g_t = specular_factors(s.N, L, s.V, s.n, s.n_t, beta)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import diffhall as dh
-from diffhall import intersect, ray_tree
+from diffhall import bvh, intersect, ray_tree
 from diffhall.vec import Vec3
 
 MATERIALS = {
@@ -68,10 +68,12 @@ def _equations(scene: dh.Scene) -> int:
 
 def test_the_traced_program_is_the_same_for_any_number_of_objects():
     """Beyond a handful of objects (intersect.FEW_OBJECTS) the traced ray tree has the
-    same operations for 9, 40 and 200 spheres: objects are arrays, not unrolled code."""
-    assert intersect.FEW_OBJECTS < 9
-    counts = {n: _equations(spheres_scene(n)) for n in (9, 40, 200)}
-    assert len(set(counts.values())) == 1, counts
+    same operations for 9 and 40 spheres, tested by brute force, and for 60 and 200,
+    searched through a hierarchy (bvh.MIN_PRIMITIVES): objects are arrays, not
+    unrolled code."""
+    assert intersect.FEW_OBJECTS < 9 and 40 < bvh.MIN_PRIMITIVES <= 60
+    counts = {n: _equations(spheres_scene(n)) for n in (9, 40, 60, 200)}
+    assert counts[9] == counts[40] and counts[60] == counts[200], counts
     # a handful of objects is selected by a short chain instead: a bounded program
     assert _equations(spheres_scene(intersect.FEW_OBJECTS - 1)) < 2 * counts[9]
 

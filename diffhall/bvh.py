@@ -1,0 +1,294 @@
+"""Bounding volume hierarchies over a scene's spheres and over its triangles.
+
+A hierarchy's shape is static structure, built once in NumPy when the scene is made
+(:func:`build`): a complete binary tree over slots, ``leaf_size`` slots to a leaf,
+each node's primitives split in two halves at their median along the longest extent
+of their centres. What it stores is the order of the primitives in the slots. The
+boxes are values: every render computes them from the primitives as they are then
+(:func:`node_boxes`), so a primitive that has moved (a fit of positions, a mesh's
+placement) is still found, only less quickly, and changing a value never recompiles.
+
+Nodes are numbered as a heap: node 1 is the root, node k's children are 2k and
+2k + 1, and with depth D the leaves are the nodes 2^D .. 2^(D+1) - 1, leaf i holding
+slots i L .. (i + 1) L - 1. Node 0 stands for "no node" in the traversals.
+
+The traversals (:func:`nearest`, :func:`crossings`) run per ray as a
+``lax.while_loop`` without a stack, mapped over the rays, and have no derivatives: the
+hit they find is intersected again, differentiably, by the caller
+(:mod:`diffhall.intersect`), as it is after the brute-force search.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+LEAF_SIZE = 4
+"""Slots per leaf."""
+
+MIN_PRIMITIVES = 48
+"""A kind of primitive with at least this many in a scene is searched through a
+hierarchy; fewer are tested by brute force, every ray against every one, which is
+faster for so few (benchmarks/objects.py measures both)."""
+
+_EMPTY = 1e30
+"""An empty node's box runs from +_EMPTY to -_EMPTY (lo > hi: never entered)."""
+
+BOX_MARGIN = 1e-5
+"""Boxes are widened by this fraction of the largest coordinate's magnitude (plus
+its square for tiny scenes), so that rounding in the box test never loses a hit that
+the exact intersection finds on the box's face."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Hierarchy:
+    """The static shape of a hierarchy: which primitive sits in each slot."""
+
+    order: np.ndarray  # (leaf_size 2^depth,) the primitive in each slot, -1: empty
+    depth: int  # D: the leaves are 2^D nodes at depth D
+    leaf_size: int  # L, slots per leaf
+    digest: str  # identifies ``order`` (hash and equality, as jit's static keys)
+
+    def __hash__(self) -> int:
+        return hash(self.digest)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Hierarchy) and other.digest == self.digest
+
+    def __repr__(self) -> str:
+        return (f"Hierarchy(primitives={int((self.order >= 0).sum())}, depth={self.depth}, "
+                f"leaf_size={self.leaf_size}, digest={self.digest})")
+
+    @property
+    def first_leaf(self) -> int:
+        """The number of the first leaf, 2^D."""
+        return 1 << self.depth
+
+
+def build(centres: np.ndarray, leaf_size: int = LEAF_SIZE) -> Hierarchy:
+    """A hierarchy over primitives with these centres (n, 3): level by level, every
+    node's primitives sorted along the longest extent of their centres and split
+    into halves (the first one the larger), all nodes of a level at once."""
+    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    n = len(centres)
+    depth = 0
+    while leaf_size << depth < n:
+        depth += 1
+    capacity = leaf_size << depth
+    slots = np.full(capacity, -1, dtype=np.int64)
+    slots[:n] = np.arange(n)
+    for level in range(depth):
+        nodes = 1 << level
+        size = capacity // nodes
+        s = slots.reshape(nodes, size)
+        valid = s >= 0
+        c = centres[np.where(valid, s, 0)]
+        lo = np.where(valid[..., None], c, np.inf).min(axis=1)
+        hi = np.where(valid[..., None], c, -np.inf).max(axis=1)
+        extent = np.where(np.isfinite(hi - lo), hi - lo, 0.0)
+        axis = np.argmax(extent, axis=1)
+        key = np.take_along_axis(c, axis[:, None, None], axis=2)[..., 0]
+        key = np.where(valid, key, np.inf)
+        # ties broken by the primitive's number: the build is deterministic
+        order = np.lexsort((np.where(valid, s, capacity), key), axis=1)
+        s = np.take_along_axis(s, order, axis=1)
+        count = valid.sum(axis=1)
+        left = (count + 1) // 2
+        half = size // 2
+        position = np.arange(size)[None, :]
+        to_right = position >= left[:, None]
+        child = np.where(to_right, 1, 0)
+        within = np.where(to_right, position - left[:, None], position)
+        children = np.full((nodes, 2, half), -1, dtype=np.int64)
+        keep = position < count[:, None]
+        rows = np.broadcast_to(np.arange(nodes)[:, None], s.shape)
+        children[rows[keep], child[keep], within[keep]] = s[keep]
+        slots = children.reshape(capacity)
+    digest = hashlib.sha256(np.asarray([depth, leaf_size], np.int64).tobytes()
+                            + slots.tobytes()).hexdigest()[:16]
+    return Hierarchy(slots, depth, leaf_size, digest)
+
+
+RAY_CHUNK = 1024
+"""Rays are traversed in chunks of this many, one chunk after another: a chunk's
+loop runs until its last ray is done, and neighbouring rays (a tile's pixels) take
+similar paths, so the chunk's steps are few more than its rays need."""
+
+
+def in_slots(h: Hierarchy, values: Array) -> Array:
+    """Per slot, its primitive's row of ``values`` (n, ...), zeros for empty slots."""
+    order = np.maximum(h.order, 0)
+    return jnp.take(values, jnp.asarray(order, jnp.int32), axis=0)
+
+
+def node_table(h: Hierarchy, lo: Array, hi: Array, rows: Array, ids: np.ndarray) -> Array:
+    """One row per node (2^(D+1), 6 + L (W + 1)) that a traversal step reads at once:
+    the node's box (lo, hi; :func:`node_boxes`), and for a leaf its slots' rows of
+    ``rows`` (slots, W), the primitives' data, and their ``ids`` (slots,) as numbers
+    (-1 for an empty slot; exact as floats below 2^24)."""
+    box_lo, box_hi = node_boxes(h, lo, hi)
+    L = h.leaf_size
+    leaves = jnp.concatenate([rows.reshape(-1, L * rows.shape[1]),
+                              jnp.asarray(ids.reshape(-1, L), rows.dtype)], axis=1)
+    leaves = jnp.concatenate([jnp.zeros((h.first_leaf, leaves.shape[1]), rows.dtype), leaves])
+    return jnp.concatenate([box_lo, box_hi, leaves], axis=1)
+
+
+def _leaf_part(h: Hierarchy, row: Array, width: int) -> tuple[Array, Array]:
+    """A node's row's leaf slots: their rows (L, width) and ids (L,)."""
+    L = h.leaf_size
+    return (row[6:6 + L * width].reshape(L, width),
+            row[6 + L * width:].astype(jnp.int32))
+
+
+def _in_chunks(one, *rays: Array) -> Array:
+    """``one`` mapped over the rays (arrays with the rays first), chunk by chunk."""
+    n = rays[0].shape[0]
+    if n <= RAY_CHUNK:
+        return jax.vmap(one)(*rays)
+    chunks = -(-n // RAY_CHUNK)
+    pad = chunks * RAY_CHUNK - n
+
+    def split(x):
+        x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad, *x.shape[1:]))]) if pad else x
+        return x.reshape(chunks, RAY_CHUNK, *x.shape[1:])
+
+    out = jax.lax.map(lambda chunk: jax.vmap(one)(*chunk), tuple(map(split, rays)))
+    return jax.tree.map(lambda x: x.reshape(chunks * RAY_CHUNK, *x.shape[2:])[:n], out)
+
+
+def node_boxes(h: Hierarchy, lo: Array, hi: Array) -> tuple[Array, Array]:
+    """Every node's box (2^(D+1), 3) from the primitives' boxes (n, 3) (row 0, no
+    node, is empty): the slots' boxes, their union per leaf, then up to the root.
+    Widened by ``BOX_MARGIN``."""
+    empty = jnp.asarray(h.order < 0)[:, None]
+    slot_lo = jnp.where(empty, _EMPTY, in_slots(h, lo))
+    slot_hi = jnp.where(empty, -_EMPTY, in_slots(h, hi))
+    scale = jnp.max(jnp.where(empty, 0.0, jnp.maximum(jnp.abs(slot_lo), jnp.abs(slot_hi))))
+    margin = BOX_MARGIN * (scale + 1.0)
+    slot_lo = jnp.where(empty, slot_lo, slot_lo - margin)
+    slot_hi = jnp.where(empty, slot_hi, slot_hi + margin)
+    leaves_lo = slot_lo.reshape(-1, h.leaf_size, 3).min(axis=1)
+    leaves_hi = slot_hi.reshape(-1, h.leaf_size, 3).max(axis=1)
+    inner = jnp.full((h.first_leaf, 3), _EMPTY, lo.dtype)
+    nodes = (jnp.concatenate([inner, leaves_lo]), jnp.concatenate([-inner, leaves_hi]))
+
+    def up(_, nodes):
+        # every inner node k from its children 2k and 2k + 1 at once: after D rounds
+        # each level has its children's union (one loop for any depth: the program
+        # does not grow with the number of primitives)
+        lo, hi = nodes
+        return (lo.at[:h.first_leaf].set(jnp.minimum(lo[0::2], lo[1::2])),
+                hi.at[:h.first_leaf].set(jnp.maximum(hi[0::2], hi[1::2])))
+
+    lo, hi = jax.lax.fori_loop(0, h.depth, up, nodes)
+    return lo.at[0].set(_EMPTY), hi.at[0].set(-_EMPTY)
+
+
+def _slabs(lo: Array, hi: Array, o: Array, inv_d: Array) -> tuple[Array, Array, Array]:
+    """The ray's entry and exit distances through boxes (..., 3), and whether each box
+    is non-empty."""
+    t1 = (lo - o) * inv_d
+    t2 = (hi - o) * inv_d
+    near = jnp.max(jnp.minimum(t1, t2), axis=-1)
+    far = jnp.min(jnp.maximum(t1, t2), axis=-1)
+    return near, far, lo[..., 0] <= hi[..., 0]
+
+
+def _inverse_direction(d: Array) -> Array:
+    tiny = jnp.asarray(1e-30, d.dtype)
+    return 1.0 / jnp.where(d == 0, tiny, d)
+
+
+def _next(node: Array) -> Array:
+    """The node visited after node's subtree, in the order root, left subtree, right
+    subtree (0 after the last): up while the node is a right child, then its
+    sibling. With t trailing ones in node's number, that is (node >> t) + 1."""
+    lowest_zero = (~node) & (node + 1)
+    t = jax.lax.population_count(lowest_zero - 1)
+    after = (node >> t) + 1
+    return jnp.where(after == 1, 0, after)
+
+
+def _meets(row: Array, o: Array, inv_d: Array, t_limit: Array) -> Array:
+    """Whether the ray meets the box of a node's row between 0 and t_limit."""
+    near, far, full = _slabs(row[0:3], row[3:6], o, inv_d)
+    return full & (far >= jnp.maximum(near, 0.0)) & (near <= t_limit)
+
+
+def nearest(h: Hierarchy, table: Array, width: int, leaf_test, o: Array, d: Array
+            ) -> tuple[Array, Array]:
+    """Each ray's nearest hit among the hierarchy's primitives: (t, index) arrays (N,),
+    inf and -1 where there is none; of equal distances, the smallest index.
+
+    ``table``: :func:`node_table` with rows of ``width``. ``leaf_test(rows, ids, o,
+    d)`` gives one ray's t over a leaf's slots, from their rows (L, width) and ids
+    (L,) (inf where a slot has no hit at t > 0). ``o``, ``d``: arrays (N, 3). No
+    derivatives.
+
+    The traversal needs no stack: each step tests one node's box and goes down to its
+    left child if the ray meets it before the nearest hit so far, else on to
+    :func:`_next`."""
+    first_leaf = h.first_leaf
+
+    def one(o, d):
+        inv_d = _inverse_direction(d)
+
+        def body(state):
+            node, t_best, best = state
+            row = table[node]
+            met = _meets(row, o, inv_d, t_best) & (node >= first_leaf)
+            inner = _meets(row, o, inv_d, t_best) & (node < first_leaf)
+            rows, ids = _leaf_part(h, row, width)
+            for t, i in zip(leaf_test(rows, ids, o, d), ids):
+                better = met & ((t < t_best) | ((t == t_best) & (i < best)))
+                t_best = jnp.where(better, t, t_best)
+                best = jnp.where(better, i, best)
+            return jnp.where(inner, 2 * node, _next(node)), t_best, best
+
+        state = (jnp.int32(1), jnp.asarray(jnp.inf, o.dtype), jnp.int32(-1))
+        _, t, i = jax.lax.while_loop(lambda s: s[0] != 0, body, state)
+        return t, i
+
+    return _in_chunks(one, o, d)
+
+
+def crossings(h: Hierarchy, table: Array, width: int, leaf_crossings, o: Array, d: Array,
+              t_max: Array, n_groups: int, opaque: Array) -> Array:
+    """How often each ray crosses each group's primitives strictly between 0 and
+    t_max: floats (N, groups).
+
+    ``table``: :func:`node_table`, whose ids are the primitives' groups.
+    ``leaf_crossings(rows, o, d, t_max)`` gives one ray's crossings (0, 1 or 2) per
+    slot of a leaf. ``opaque`` (groups,): groups whose every crossing makes the
+    shadow factor 0. A ray stops once it has crossed opaque surfaces twice: the
+    shadow factor and all its first derivatives in the factors are then 0, so the
+    counts it has are as good as all of them. No derivatives."""
+    first_leaf = h.first_leaf
+    groups = jnp.arange(n_groups)
+
+    def one(o, d, t_max):
+        inv_d = _inverse_direction(d)
+
+        def body(state):
+            node, counts, dark = state
+            row = table[node]
+            met = _meets(row, o, inv_d, t_max)
+            leaf = node >= first_leaf
+            rows, group = _leaf_part(h, row, width)
+            crossed = jnp.where(met & leaf & (group >= 0), leaf_crossings(rows, o, d, t_max),
+                                0.0)
+            counts = counts + jnp.sum(crossed[:, None] * (group[:, None] == groups), axis=0)
+            dark = dark + jnp.sum(crossed * opaque[jnp.maximum(group, 0)])
+            node = jnp.where(met & ~leaf, 2 * node, _next(node))
+            return jnp.where(dark >= 2.0, 0, node), counts, dark
+
+        state = (jnp.int32(1), jnp.zeros(n_groups, o.dtype), jnp.zeros((), o.dtype))
+        return jax.lax.while_loop(lambda s: s[0] != 0, body, state)[1]
+
+    return _in_chunks(one, o, d, t_max)

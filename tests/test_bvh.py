@@ -1,0 +1,252 @@
+"""The bounding volume hierarchies: built over every primitive once, boxes that hold
+their primitives, and the same hits, crossings, images and derivatives as brute
+force, also after primitives have moved."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffhall as dh
+from diffhall import bvh, intersect, mesh_shapes, shading
+from diffhall.vec import Vec3
+
+MATERIALS = {
+    "plastic": dict(k_dr=0.6, k_sr=0.35, n=40.0, F_dr=[0.8, 0.3, 0.2]),
+    "glass": dict(k_dr=0.02, k_sr=0.1, k_st=0.85, n=120.0, n_t=80.0, eta=1.5,
+                  T=[0.9, 0.95, 0.9]),
+    "tinted": dict(k_dr=0.1, k_st=0.5, n_t=30.0, eta=1.0, F_st=[0.9, 0.5, 0.3]),
+    "matte": dict(k_dr=0.9, F_dr=[0.3, 0.8, 0.4]),
+}
+
+
+def _junk_triangles(rng) -> tuple[np.ndarray, np.ndarray]:
+    """An opaque soup of small triangles: random ones, degenerate ones (a repeated
+    corner, three corners on a line) and every tenth one twice (coincident)."""
+    centres = rng.uniform([-2.0, -0.9, -2.5], [2.0, 0.6, -0.5], (50, 3))
+    corners = centres[:, None, :] + rng.normal(0.0, 0.25, (50, 3, 3))
+    corners[3, 2] = corners[3, 0]  # a repeated corner
+    corners[7, 2] = 0.5 * (corners[7, 0] + corners[7, 1])  # collinear corners
+    corners = np.concatenate([corners, corners[::10]])
+    vertices = corners.reshape(-1, 3)
+    return vertices, np.arange(len(vertices)).reshape(-1, 3)
+
+
+def random_scene(seed: int = 0, size: int = 16, n_spheres: int = 60, depth: int = 1) -> dh.Scene:
+    """Spheres of four materials (two coincident), a glass icosphere mesh, an opaque
+    triangle soup and a floor, one light: each of the sphere and triangle kinds has enough
+    primitives for a hierarchy."""
+    rng = np.random.default_rng(seed)
+    objects = [dict(type="sphere", center=rng.uniform([-2.5, -0.8, -2.5], [2.5, 0.8, 1.0]).tolist(),
+                    radius=float(rng.uniform(0.1, 0.35)),
+                    material=("plastic", "glass", "tinted", "matte")[k % 4])
+               for k in range(n_spheres)]
+    objects.append(dict(objects[5]))  # a coincident sphere
+    v, f = mesh_shapes.icosphere(2)
+    objects.append(dict(type="mesh", vertices=v, faces=f, material="glass", smooth=True,
+                        translate=[0.4, 0.1, 0.3], scale=[0.7, 0.7, 0.7]))
+    v, f = _junk_triangles(rng)
+    objects.append(dict(type="mesh", vertices=v, faces=f, material="matte"))
+    objects.append(dict(type="plane", point=[0.0, -1.0, 0.0], normal=[0.0, 1.0, 0.0],
+                        material="matte"))
+    return dh.make_scene(
+        cameras=dh.make_camera([0.0, 2.0, 6.0], [0.0, -0.3, 0.0], 45.0, size, size),
+        materials=MATERIALS, objects=objects,
+        lights=[dict(position=[3.0, 5.0, 4.0, 1.0], color=[1.0, 1.0, 1.0])],
+        ambient=0.1, background=[0.1, 0.1, 0.15], depth=depth)
+
+
+def brute_force(scene: dh.Scene) -> dh.Scene:
+    """The scene without its hierarchies: every ray tested against every primitive."""
+    return scene.replace(
+        spheres=dataclasses.replace(scene.spheres, hierarchy=None),
+        triangles=dataclasses.replace(scene.triangles, hierarchy=None))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    s = random_scene()
+    assert s.spheres.hierarchy is not None and s.triangles.hierarchy is not None
+    return s
+
+
+@pytest.fixture(scope="module")
+def render():
+    return jax.jit(dh.render)
+
+
+def test_a_hierarchy_holds_every_primitive_once_and_its_boxes_hold_them():
+    rng = np.random.default_rng(1)
+    for n in (1, 3, 4, 5, 48, 97, 1000):
+        centres = rng.normal(size=(n, 3)) * [5.0, 1.0, 0.1]
+        centres[: n // 3] = centres[0]  # many coincident centres
+        h = bvh.build(centres)
+        assert sorted(h.order[h.order >= 0].tolist()) == list(range(n))
+        assert len(h.order) == h.leaf_size << h.depth and len(h.order) < 2 * max(n, 4)
+        assert h == bvh.build(centres) and hash(h) == hash(bvh.build(centres))
+        lo = jnp.asarray(centres - 0.1)
+        hi = jnp.asarray(centres + 0.2)
+        box_lo, box_hi = map(np.asarray, bvh.node_boxes(h, lo, hi))
+        # every primitive's box lies in its leaf's box and in each of its ancestors'
+        slot = np.flatnonzero(h.order >= 0)
+        node = h.first_leaf + slot // h.leaf_size
+        prim = h.order[slot]
+        while (node >= 1).any():
+            assert (box_lo[node] <= np.asarray(lo)[prim]).all()
+            assert (box_hi[node] >= np.asarray(hi)[prim]).all()
+            node = node // 2
+            keep = node >= 1
+            node, prim = node[keep], prim[keep]
+        # a leaf holds at most leaf_size primitives, and one with none has an empty box
+        per_leaf = (h.order.reshape(-1, h.leaf_size) >= 0).sum(axis=1)
+        assert per_leaf.max() <= h.leaf_size
+        empty = h.first_leaf + np.flatnonzero(per_leaf == 0)
+        assert (box_lo[empty, 0] > box_hi[empty, 0]).all()
+
+
+def _rays(scene: dh.Scene, rng) -> tuple[Vec3, Vec3]:
+    """Random rays from all around, rays aimed at triangles' corners and edges, and
+    rays along triangles' edges (in their planes)."""
+    v = np.asarray(scene.triangles.placed_vertices())
+    n = 600
+    o = rng.uniform(-4.0, 4.0, (n, 3))
+    d = rng.normal(size=(n, 3))
+    k = rng.integers(0, len(v), 200)
+    w = rng.uniform(0.0, 1.0, (200, 1))
+    aim = np.concatenate([v[k[:100], 0], w[100:] * v[k[100:], 0] + (1 - w[100:]) * v[k[100:], 1]])
+    d[:200] = aim - o[:200]
+    e = rng.integers(0, len(v), 100)
+    o[200:300] = v[e, 0] - 0.5 * (v[e, 1] - v[e, 0])
+    d[200:300] = v[e, 1] - v[e, 0]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return Vec3.of(jnp.asarray(o, jnp.float32)), Vec3.of(jnp.asarray(d, jnp.float32))
+
+
+def test_nearest_hits_and_shadow_crossings_equal_brute_force(scene):
+    rng = np.random.default_rng(2)
+    o, d = _rays(scene, rng)
+    searched, brute = intersect.primitives(scene), intersect.primitives(brute_force(scene))
+    mats = shading.object_materials(scene)
+    M = len(scene.materials.names)
+
+    @jax.jit
+    def find(prims, o, d):
+        h = intersect.nearest_hit(prims, o, d)
+        t_max = jnp.where(jnp.arange(o.x.shape[0]) % 2 == 0, jnp.inf, 2.0)
+        counts = intersect.crossings_by_group(prims, o, d, t_max, mats.material_of, M)
+        return h.index, h.t, counts
+
+    index, t, counts = find(searched, o, d)
+    index_b, t_b, counts_b = find(brute, o, d)
+    hits = np.asarray(index_b) >= 0
+    assert 0.3 < hits.mean() < 0.95  # the rays hit and miss
+    assert (np.asarray(index_b) >= len(scene.spheres.material) + 1).sum() > 100  # triangles
+    index, index_b, t, t_b = map(np.asarray, (index, index_b, t, t_b))
+    differ = np.flatnonzero(index != index_b)
+    # rays along edges pass through the corners at the edges' ends, where several
+    # triangles meet: which one a ray hits there, or whether it grazes past, is
+    # decided by rounding, which differs between the two programs
+    assert len(differ) <= 10 and ((200 <= differ) & (differ < 300)).all()
+    v = np.asarray(scene.triangles.placed_vertices(), np.float64)
+    first = len(scene.spheres.material) + 1
+    o64, d64 = np.asarray(o.array(), np.float64), np.asarray(d.array(), np.float64)
+    for k in differ:
+        for i in (index[k], index_b[k]):
+            if i < 0:
+                continue
+            assert i >= first  # a triangle, not a sphere
+            p = o64[k] + d64[k] * t_b[k] if i == index_b[k] else o64[k] + d64[k] * t[k]
+            assert np.linalg.norm(v[i - first] - p, axis=1).min() < 1e-4  # at a corner
+    keep = np.setdiff1d(np.arange(len(index)), differ)
+    # a grazing ray's root is ill-conditioned: rounding moves it further there
+    close = np.isclose(t[keep], t_b[keep], rtol=1e-6, atol=1e-6)
+    assert close.mean() > 0.99
+    np.testing.assert_allclose(t[keep], t_b[keep], rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(counts)[:, keep], np.asarray(counts_b)[:, keep])
+    assert np.asarray(counts_b).max() >= 4  # rays cross a material's surfaces many times
+
+
+def test_a_shadow_ray_stops_after_two_opaque_crossings_and_keeps_the_derivatives(scene):
+    rng = np.random.default_rng(3)
+    o, d = _rays(scene, rng)
+    searched, brute = intersect.primitives(scene), intersect.primitives(brute_force(scene))
+    mats = shading.object_materials(scene)
+    M = len(scene.materials.names)
+    names = list(scene.materials.names)
+    opaque = jnp.asarray([name in ("matte", "plastic") for name in names])
+    x = jnp.asarray([0.0 if name in ("matte", "plastic") else 0.6 + 0.05 * i
+                     for i, name in enumerate(names)], jnp.float32)
+
+    def shadow(prims):
+        counts = intersect.crossings_by_group(prims, o, d, jnp.full(o.x.shape, jnp.inf),
+                                              mats.material_of, M, opaque)
+
+        def S(x):
+            return shading.shadow_factor(counts, (x[:, None],))[0]
+
+        return counts, *jax.jvp(S, (x,), (jnp.ones_like(x),))
+
+    counts, S, dS = jax.jit(shadow)(searched)
+    counts_b, S_b, dS_b = jax.jit(shadow)(brute)
+    stopped = (np.asarray(counts) != np.asarray(counts_b)).any(axis=0)
+    assert stopped.sum() > 20  # some rays were followed no further
+    dark = np.asarray(opaque, float) @ np.asarray(counts)
+    assert (dark[stopped] >= 2).all()
+    np.testing.assert_array_equal(S, S_b)
+    np.testing.assert_allclose(dS, dS_b, rtol=1e-6, atol=0)
+    assert (np.asarray(dS_b)[np.asarray(S_b) == 0] != 0).any()  # one opaque crossing
+
+
+def test_renders_equal_brute_force_and_both_modes_of_derivatives_agree(scene, render):
+    brute = brute_force(scene)
+    image, image_b = render(scene), render(brute)
+    assert float(jnp.std(image_b)) > 0.05
+    np.testing.assert_allclose(image, image_b, rtol=1e-5, atol=1e-6)
+    # the derivatives are those of the hit primitive, found either way (the code after
+    # the search is the same): reverse and forward mode agree, and with differences
+    target = image_b * 0.9 + 0.02
+
+    def wrt(s):
+        return (s.materials.k_st, s.spheres.center, s.triangles.translate)
+
+    loss, (g_k_st, g_center, g_translate) = dh.loss_and_grad(scene, target, wrt=wrt)
+    glass = scene.materials.index("tinted")
+    seen = int(np.argmax(np.abs(np.asarray(g_center)).sum(axis=1)))  # a sphere in view
+    paths = ["materials.tinted.k_st", f"objects.{seen}.center", "objects.61.translate"]
+    jac = dh.derivative_images(scene, paths)
+    weights = 2.0 * (np.asarray(image) - np.asarray(target)) / image.size
+
+    def along(p):
+        return np.tensordot(np.asarray(jac[p]), weights, axes=weights.ndim)
+
+    for p, g in zip(paths, (g_k_st[glass], g_center[seen], g_translate[0])):
+        assert np.abs(np.asarray(g)).max() > 1e-6
+        np.testing.assert_allclose(along(p), g, rtol=1e-3, atol=1e-3 * np.abs(g).max())
+
+    def loss_at(k):
+        s = scene.set("materials.tinted.k_st", k)
+        return float(jnp.mean((render(s) - target) ** 2))
+
+    k, h = float(scene.materials.k_st[glass]), 1e-2
+    central = (loss_at(k + h) - loss_at(k - h)) / (2 * h)
+    assert float(g_k_st[glass]) == pytest.approx(central, rel=3e-3)
+
+
+def test_moved_primitives_are_still_found_without_compiling_again(scene, render):
+    rng = np.random.default_rng(4)
+    centres = np.asarray(scene.spheres.center)
+    moved = scene.replace(spheres=dataclasses.replace(
+        scene.spheres, center=jnp.asarray(rng.permutation(centres) + [0.3, 0.0, -0.2],
+                                          scene.spheres.center.dtype)))
+    moved = moved.set("objects.61.translate", [-1.5, 0.4, 0.6])
+    render(scene)
+    before = render._cache_size()
+    image = render(moved)
+    assert render._cache_size() == before
+    image_b = render(brute_force(moved))
+    np.testing.assert_allclose(image, image_b, rtol=1e-5, atol=1e-6)
+    assert np.abs(np.asarray(image) - np.asarray(render(scene))).max() > 0.1
