@@ -1,14 +1,14 @@
 """Scenes of many objects: ``python -m benchmarks.objects SIZE [--repeats R]``.
 
-Random small spheres (a third of them glass) over a checker floor, and icosphere
-meshes on it (plastic and glass), rendered at SIZE², depth 3, spp 1, two lights. For
-each scene: ``compile_s``, tracing, lowering and XLA compilation of the render
+Random small spheres (a third of them glass) over a checker floor, a glass
+icosphere mesh (5,120 triangles) and the plastic torus knot (100,000 triangles,
+data/meshes/torus_knot.obj) on it, rendered at SIZE², depth 3, spp 1, two lights.
+For each scene: ``compile_s``, tracing, lowering and XLA compilation of the render
 (``jax.jit(...).lower(...).compile()``), and ``forward_s``, the median wall-clock time
-of the compiled render. Prints one JSON object.
-
-Objects are tested by brute force (every ray against every object, as arrays): the
-compiled program does not grow with the count, the forward time grows linearly with
-it. There is no acceleration structure yet.
+of the compiled render, as the renderer chooses (``searched``: whether a kind went
+through its bounding volume hierarchy, diffhall/bvh.py) and, where the other way is
+not hopeless, the other way (``other``: the hierarchy built, or left out). Prints
+one JSON object.
 """
 
 from __future__ import annotations
@@ -21,8 +21,9 @@ import time
 
 import numpy as np
 
-SPHERE_COUNTS = (1, 5, 17, 65, 257)
-ICOSPHERE_LEVELS = (2, 3)
+SPHERE_COUNTS = (1, 64, 256, 1024, 2048)
+MESHES = (("icosphere 4 (5,120 triangles), glass", "icosphere", "glass"),
+          ("torus knot (100,000 triangles), plastic", "torus_knot", "plastic"))
 
 
 def spheres_scene(n: int, size: int, seed: int = 0):
@@ -41,6 +42,42 @@ def mesh_scene(level: int, material: str, size: int):
     v, f = mesh_shapes.icosphere(level)
     return _scene([dict(type="mesh", vertices=v, faces=f, material=material, smooth=True)],
                   size)
+
+
+def knot_scene(size: int):
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "data" / "meshes" / "torus_knot.obj"
+    return _scene([dict(type="mesh", file=str(path), material="plastic", smooth=True,
+                        scale=[0.6, 0.6, 0.6])], size)
+
+
+def other_way(scene):
+    """The scene searched the other way: each kind's hierarchy left out where it has
+    one, built where it has none."""
+    import dataclasses
+
+    import numpy as np
+
+    from diffhall import bvh
+
+    def flip(group, centres):
+        if group is None or not len(group.material):
+            return group
+        return dataclasses.replace(
+            group, hierarchy=None if group.hierarchy is not None else bvh.build(centres()))
+
+    tri = scene.triangles
+    return scene.replace(
+        spheres=flip(scene.spheres, lambda: np.asarray(scene.spheres.center)),
+        triangles=flip(tri, lambda: np.asarray(tri.placed_vertices()).mean(axis=1)))
+
+
+def searched(scene) -> dict:
+    """Which kinds go through a hierarchy."""
+    tri = scene.triangles
+    return dict(spheres=scene.spheres.hierarchy is not None,
+                triangles=tri is not None and tri.hierarchy is not None)
 
 
 def _scene(objects: list, size: int):
@@ -85,15 +122,24 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("size", type=int)
     p.add_argument("--repeats", type=int, default=3)
     a = p.parse_args(argv)
-    out = {"size": a.size, "spheres": {}, "icospheres": {}}
-    for n in SPHERE_COUNTS:
-        out["spheres"][n] = time_scene(spheres_scene(n, a.size), a.repeats)
-        print(f"{n} spheres: {out['spheres'][n]}", flush=True)
-    for level in ICOSPHERE_LEVELS:
-        for material in ("plastic", "glass"):
-            key = f"level {level} ({20 * 4 ** level} triangles), {material}"
-            out["icospheres"][key] = time_scene(mesh_scene(level, material, a.size), a.repeats)
-            print(f"{key}: {out['icospheres'][key]}", flush=True)
+    p.add_argument("--only", choices=("spheres", "meshes"), default=None)
+    a = p.parse_args(argv)
+    out = {"size": a.size, "scenes": {}}
+    scenes = []
+    if a.only != "meshes":
+        scenes += [(f"{n} spheres", lambda n=n: spheres_scene(n, a.size), True)
+                   for n in SPHERE_COUNTS]
+    if a.only != "spheres":
+        scenes += [(MESHES[0][0], lambda: mesh_scene(4, "glass", a.size), True),
+                   # by brute force, 100,000 triangles take minutes a render
+                   (MESHES[1][0], lambda: knot_scene(a.size), False)]
+    for key, make, both in scenes:
+        scene = make()
+        row = dict(searched=searched(scene), **time_scene(scene, a.repeats))
+        if both:
+            row["other"] = time_scene(other_way(scene), a.repeats)
+        out["scenes"][key] = row
+        print(f"{key}: {row}", flush=True)
     print(json.dumps(out))
 
 

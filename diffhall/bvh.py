@@ -31,10 +31,15 @@ from jaxtyping import Array
 LEAF_SIZE = 4
 """Slots per leaf."""
 
-MIN_PRIMITIVES = 48
-"""A kind of primitive with at least this many in a scene is searched through a
-hierarchy; fewer are tested by brute force, every ray against every one, which is
-faster for so few (benchmarks/objects.py measures both)."""
+MIN_SPHERES = 4096
+"""A scene with at least this many spheres searches them through a hierarchy; fewer
+are tested by brute force, every ray against every sphere, which XLA vectorises so
+well that it renders faster below about this many on a CPU (benchmarks/objects.py
+measures both ways)."""
+
+MIN_TRIANGLES = 1024
+"""The same for triangles, whose test costs more: from about a thousand on, the
+hierarchy renders faster."""
 
 _EMPTY = 1e30
 """An empty node's box runs from +_EMPTY to -_EMPTY (lo > hi: never entered)."""

@@ -860,7 +860,7 @@ def make_scene(
             radius=_array(np.asarray(sph_r, dtype=float).reshape(-1)),
             material=tuple(sph_m),
             hierarchy=(bvh.build(np.asarray(sph_c, dtype=float).reshape(-1, 3))
-                       if len(sph_m) >= bvh.MIN_PRIMITIVES else None),
+                       if len(sph_m) >= bvh.MIN_SPHERES else None),
         ),
         planes=Planes(
             point=_array(np.asarray(pl_p, dtype=float).reshape(-1, 3)),
@@ -891,7 +891,7 @@ def make_scene(
 def _with_hierarchy(triangles: Triangles) -> Triangles:
     """The triangles with their hierarchy, built from where they are placed, where
     there are enough of them to be searched so."""
-    if len(triangles.material) < bvh.MIN_PRIMITIVES:
+    if len(triangles.material) < bvh.MIN_TRIANGLES:
         return triangles
     centres = np.asarray(triangles.placed_vertices(), dtype=float).mean(axis=1)
     return dataclasses.replace(triangles, hierarchy=bvh.build(centres))

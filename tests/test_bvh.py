@@ -38,8 +38,7 @@ def _junk_triangles(rng) -> tuple[np.ndarray, np.ndarray]:
 
 def random_scene(seed: int = 0, size: int = 16, n_spheres: int = 60, depth: int = 1) -> dh.Scene:
     """Spheres of four materials (two coincident), a glass icosphere mesh, an opaque
-    triangle soup and a floor, one light: each of the sphere and triangle kinds has enough
-    primitives for a hierarchy."""
+    triangle soup and a floor, one light."""
     rng = np.random.default_rng(seed)
     objects = [dict(type="sphere", center=rng.uniform([-2.5, -0.8, -2.5], [2.5, 0.8, 1.0]).tolist(),
                     radius=float(rng.uniform(0.1, 0.35)),
@@ -69,7 +68,11 @@ def brute_force(scene: dh.Scene) -> dh.Scene:
 
 @pytest.fixture(scope="module")
 def scene():
-    s = random_scene()
+    with pytest.MonkeyPatch.context() as patch:
+        # a few hundred primitives of each kind, searched as thousands would be
+        patch.setattr(bvh, "MIN_SPHERES", 48)
+        patch.setattr(bvh, "MIN_TRIANGLES", 48)
+        s = random_scene()
     assert s.spheres.hierarchy is not None and s.triangles.hierarchy is not None
     return s
 

@@ -68,11 +68,15 @@ def _equations(scene: dh.Scene) -> int:
 
 def test_the_traced_program_is_the_same_for_any_number_of_objects():
     """Beyond a handful of objects (intersect.FEW_OBJECTS) the traced ray tree has the
-    same operations for 9 and 40 spheres, tested by brute force, and for 60 and 200,
-    searched through a hierarchy (bvh.MIN_PRIMITIVES): objects are arrays, not
-    unrolled code."""
-    assert intersect.FEW_OBJECTS < 9 and 40 < bvh.MIN_PRIMITIVES <= 60
-    counts = {n: _equations(spheres_scene(n)) for n in (9, 40, 60, 200)}
+    same operations for 9 and 40 spheres, tested by brute force, and for 60 and 200
+    searched through a hierarchy (at a lowered bvh.MIN_SPHERES): objects are
+    arrays, not unrolled code."""
+    assert intersect.FEW_OBJECTS < 9
+    counts = {n: _equations(spheres_scene(n)) for n in (9, 40)}
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(bvh, "MIN_SPHERES", 48)
+        patch.setattr(bvh, "MIN_TRIANGLES", 48)
+        counts.update({n: _equations(spheres_scene(n)) for n in (60, 200)})
     assert counts[9] == counts[40] and counts[60] == counts[200], counts
     # a handful of objects is selected by a short chain instead: a bounded program
     assert _equations(spheres_scene(intersect.FEW_OBJECTS - 1)) < 2 * counts[9]
