@@ -28,26 +28,27 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-LEAF_SIZE = 4
-"""Slots per leaf."""
+LEAF_SIZE = 1
+"""Slots per leaf. Mapped over rays, every step of a traversal computes a leaf's
+tests whether or not it is at a leaf, so one primitive a leaf is the fastest (the
+teapot's camera rays at 128² are searched 2.1× faster than with four)."""
 
-MIN_SPHERES = 4096
+MIN_SPHERES = 1024
 """A scene with at least this many spheres searches them through a hierarchy; fewer
 are tested by brute force, every ray against every sphere, which XLA vectorises so
-well that it renders faster below about this many on a CPU (benchmarks/objects.py
+well that it renders as fast at about this many on a CPU (benchmarks/objects.py
 measures both ways)."""
 
 MIN_TRIANGLES = 1024
-"""The same for triangles, whose test costs more: from about a thousand on, the
-hierarchy renders faster."""
+"""The same for triangles (5,120 render 3.8× faster searched)."""
 
 _EMPTY = 1e30
 """An empty node's box runs from +_EMPTY to -_EMPTY (lo > hi: never entered)."""
 
 BOX_MARGIN = 1e-5
-"""Boxes are widened by this fraction of the largest coordinate's magnitude (plus
-its square for tiny scenes), so that rounding in the box test never loses a hit that
-the exact intersection finds on the box's face."""
+"""Boxes are widened by this fraction of (1 + the largest coordinate's magnitude), so
+that rounding in the box test never loses a hit that the intersection finds on a
+box's face."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -55,6 +56,7 @@ class Hierarchy:
     """The static shape of a hierarchy: which primitive sits in each slot."""
 
     order: np.ndarray  # (leaf_size 2^depth,) the primitive in each slot, -1: empty
+    axis: np.ndarray  # (2^depth,) the axis each inner node's primitives were split on
     depth: int  # D: the leaves are 2^D nodes at depth D
     leaf_size: int  # L, slots per leaf
     digest: str  # identifies ``order`` (hash and equality, as jit's static keys)
@@ -87,6 +89,7 @@ def build(centres: np.ndarray, leaf_size: int = LEAF_SIZE) -> Hierarchy:
     capacity = leaf_size << depth
     slots = np.full(capacity, -1, dtype=np.int64)
     slots[:n] = np.arange(n)
+    split_axis = np.zeros(1 << depth, dtype=np.int64)
     for level in range(depth):
         nodes = 1 << level
         size = capacity // nodes
@@ -97,6 +100,7 @@ def build(centres: np.ndarray, leaf_size: int = LEAF_SIZE) -> Hierarchy:
         hi = np.where(valid[..., None], c, -np.inf).max(axis=1)
         extent = np.where(np.isfinite(hi - lo), hi - lo, 0.0)
         axis = np.argmax(extent, axis=1)
+        split_axis[nodes:2 * nodes] = axis
         key = np.take_along_axis(c, axis[:, None, None], axis=2)[..., 0]
         key = np.where(valid, key, np.inf)
         # ties broken by the primitive's number: the build is deterministic
@@ -115,8 +119,8 @@ def build(centres: np.ndarray, leaf_size: int = LEAF_SIZE) -> Hierarchy:
         children[rows[keep], child[keep], within[keep]] = s[keep]
         slots = children.reshape(capacity)
     digest = hashlib.sha256(np.asarray([depth, leaf_size], np.int64).tobytes()
-                            + slots.tobytes()).hexdigest()[:16]
-    return Hierarchy(slots, depth, leaf_size, digest)
+                            + slots.tobytes() + split_axis.tobytes()).hexdigest()[:16]
+    return Hierarchy(slots, split_axis, depth, leaf_size, digest)
 
 
 RAY_CHUNK = 1024
@@ -132,23 +136,24 @@ def in_slots(h: Hierarchy, values: Array) -> Array:
 
 
 def node_table(h: Hierarchy, lo: Array, hi: Array, rows: Array, ids: np.ndarray) -> Array:
-    """One row per node (2^(D+1), 6 + L (W + 1)) that a traversal step reads at once:
-    the node's box (lo, hi; :func:`node_boxes`), and for a leaf its slots' rows of
-    ``rows`` (slots, W), the primitives' data, and their ``ids`` (slots,) as numbers
-    (-1 for an empty slot; exact as floats below 2^24)."""
+    """One row per node (2^(D+1), 7 + L (W + 1)) that a traversal step reads at once:
+    the node's box (lo, hi; :func:`node_boxes`), its split axis, and for a leaf its
+    slots' rows of ``rows`` (slots, W), the primitives' data, and their ``ids``
+    (slots,) as numbers (-1 for an empty slot; exact as floats below 2^24)."""
     box_lo, box_hi = node_boxes(h, lo, hi)
     L = h.leaf_size
     leaves = jnp.concatenate([rows.reshape(-1, L * rows.shape[1]),
                               jnp.asarray(ids.reshape(-1, L), rows.dtype)], axis=1)
     leaves = jnp.concatenate([jnp.zeros((h.first_leaf, leaves.shape[1]), rows.dtype), leaves])
-    return jnp.concatenate([box_lo, box_hi, leaves], axis=1)
+    axis = np.concatenate([h.axis, np.zeros(h.first_leaf, h.axis.dtype)])[:, None]
+    return jnp.concatenate([box_lo, box_hi, jnp.asarray(axis, rows.dtype), leaves], axis=1)
 
 
 def _leaf_part(h: Hierarchy, row: Array, width: int) -> tuple[Array, Array]:
     """A node's row's leaf slots: their rows (L, width) and ids (L,)."""
     L = h.leaf_size
-    return (row[6:6 + L * width].reshape(L, width),
-            row[6 + L * width:].astype(jnp.int32))
+    return (row[7:7 + L * width].reshape(L, width),
+            row[7 + L * width:].astype(jnp.int32))
 
 
 def _in_chunks(one, *rays: Array) -> Array:
@@ -236,31 +241,50 @@ def nearest(h: Hierarchy, table: Array, width: int, leaf_test, o: Array, d: Arra
     (L,) (inf where a slot has no hit at t > 0). ``o``, ``d``: arrays (N, 3). No
     derivatives.
 
-    The traversal needs no stack: each step tests one node's box and goes down to its
-    left child if the ray meets it before the nearest hit so far, else on to
-    :func:`_next`."""
+    The traversal needs no stack: each step tests one node's box; where the ray meets
+    it before the nearest hit so far, it goes down to the child on the near side of
+    the node's split (by the sign of the ray's direction along its axis) and notes
+    in a trail (a bit per level) that the other child is still to be visited; else
+    it goes to the deepest such child (:func:`_pending`)."""
     first_leaf = h.first_leaf
 
     def one(o, d):
         inv_d = _inverse_direction(d)
 
         def body(state):
-            node, t_best, best = state
+            node, trail, t_best, best = state
             row = table[node]
-            met = _meets(row, o, inv_d, t_best) & (node >= first_leaf)
-            inner = _meets(row, o, inv_d, t_best) & (node < first_leaf)
+            met = _meets(row, o, inv_d, t_best)
+            leaf = node >= first_leaf
             rows, ids = _leaf_part(h, row, width)
             for t, i in zip(leaf_test(rows, ids, o, d), ids):
-                better = met & ((t < t_best) | ((t == t_best) & (i < best)))
+                better = met & leaf & ((t < t_best) | ((t == t_best) & (i < best)))
                 t_best = jnp.where(better, t, t_best)
                 best = jnp.where(better, i, best)
-            return jnp.where(inner, 2 * node, _next(node)), t_best, best
+            descend = met & ~leaf
+            level = 31 - jax.lax.clz(node)
+            away = (d[row[6].astype(jnp.int32)] < 0).astype(jnp.int32)
+            after, trail_after = _pending(node, level, trail)
+            node = jnp.where(descend, 2 * node + away, after)
+            trail = jnp.where(descend, trail | (1 << (level + 1)), trail_after)
+            return node, trail, t_best, best
 
-        state = (jnp.int32(1), jnp.asarray(jnp.inf, o.dtype), jnp.int32(-1))
-        _, t, i = jax.lax.while_loop(lambda s: s[0] != 0, body, state)
+        state = (jnp.int32(1), jnp.int32(0), jnp.asarray(jnp.inf, o.dtype), jnp.int32(-1))
+        _, _, t, i = jax.lax.while_loop(lambda s: s[0] != 0, body, state)
         return t, i
 
     return _in_chunks(one, o, d)
+
+
+def _pending(node: Array, level: Array, trail: Array) -> tuple[Array, Array]:
+    """Where an ordered traversal goes after node (at ``level``; root 0) and its
+    subtree: the far child it has yet to visit at the deepest level of ``trail``
+    (bit l: the far child at level l is pending), with that bit cleared; 0 if none."""
+    pending = trail & ((2 << level) - 1)
+    top = jnp.maximum(31 - jax.lax.clz(pending), 0)
+    sibling = (node >> jnp.maximum(level - top, 0)) ^ 1
+    return (jnp.where(pending != 0, sibling, 0),
+            jnp.where(pending != 0, trail & ~(1 << top), trail))
 
 
 def crossings(h: Hierarchy, table: Array, width: int, leaf_crossings, o: Array, d: Array,
