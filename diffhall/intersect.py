@@ -2,11 +2,12 @@
 
 Rays are a batch of ``Vec3`` (one array per component, see :mod:`diffhall.vec`);
 primitives are data, :class:`Primitives`: one array per field over all primitives of
-a kind. Each ray is tested against every primitive at once, as arrays of shape
-(rays, objects) (brute force; the compiled program is the same for any number of
-objects), and each ray's hit object's fields are gathered by its index. A miss is
-``inf`` in the comparisons, never a Python ``if``; the values that flow on are
-guarded so that misses stay finite.
+a kind. Each ray is tested against every primitive of a kind at once, as arrays of
+shape (rays, objects) (brute force; the compiled program is the same for any number
+of objects), or, where a kind has a hierarchy (:mod:`diffhall.bvh`), searched through
+it; each ray's hit object's fields are then gathered by its index and its root is
+differentiated from them alone. A miss is ``inf`` in the comparisons, never a Python
+``if``; the values that flow on are guarded so that misses stay finite.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ import pytest
 import reference as ref
 
 import diffhall as dh
-from diffhall import mesh_shapes
+from diffhall import bvh, mesh_shapes
 
 ATOL = 3e-5
 RTOL = 5e-4
@@ -210,7 +210,13 @@ def compare(image: np.ndarray, expected: dict[str, np.ndarray]) -> tuple[np.ndar
 @pytest.mark.parametrize("name", sorted(SPECS))
 def test_render_matches_reference(name):
     spec = SPECS[name]
-    image = np.asarray(dh.render(ref.scene_from_spec(spec)))
+    with pytest.MonkeyPatch.context() as patch:
+        if name == "cubes":  # brute force in the reference, a hierarchy in the renderer
+            patch.setattr(bvh, "MIN_TRIANGLES", 1)
+        scene = ref.scene_from_spec(spec)
+    assert (name == "cubes") == (scene.triangles is not None
+                                 and scene.triangles.hierarchy is not None)
+    image = np.asarray(dh.render(scene))
     expected = ref.render(spec)
     H, W = spec["camera"]["height"], spec["camera"]["width"]
     assert image.shape == expected["image"].shape == (H, W, spec.get("n_channels", 3))
