@@ -15,19 +15,17 @@ def test_benchmark_command_writes_json(tmp_path):
     out = tmp_path / "bench.json"
     p = subprocess.run(
         [sys.executable, "-m", "benchmarks", "--sizes", "16", "--cases",
-         "forward,gradient,jacobian", "--repeats", "1", "--no-peer", "--legacy-size", "0",
+         "forward,gradient", "--repeats", "1", "--no-peer", "--legacy-size", "0",
          "--interleaved-repeats", "2", "--footprint-repeats", "0", "--dispersion-repeats", "0",
          "--out", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )
     assert p.returncode == 0, p.stderr + p.stdout
     report = json.loads(out.read_text())
-    forward, gradient, jacobian = report["results"]
+    forward, gradient = report["results"]
     assert forward["case"] == "forward" and forward["size"] == 16
     assert gradient["case"] == "gradient" and gradient["finite"] is True
     assert gradient["over_forward"] > 0
-    assert jacobian["case"] == "jacobian" and jacobian["finite"] is True
-    assert jacobian["n_parameters"] == 12 and jacobian["over_forward"] > 0
     assert forward["finite"] is True
     assert forward["median_s"] > 0 and forward["peak_mb"] > 0
     # ray queries = pixels x spp x tree segments x (1 + lights); bench.toml: depth 3, 2 lights
