@@ -70,18 +70,3 @@ def small_scene(width: int = 16, height: int = 16, depth: int = 2) -> dh.Scene:
 @pytest.fixture(scope="session")
 def scene() -> dh.Scene:
     return small_scene()
-
-
-# The slowest files first: pytest-xdist hands whole files (--dist loadfile) to the
-# workers in collection order, so a slow file collected last runs alone at the end
-# while the other workers idle.
-SLOW_FILES = ("test_notebooks.py", "test_loss_and_grad.py", "test_derivatives.py",
-              "test_benchmarks.py", "test_sharding.py", "test_skipped_nodes.py",
-              "test_meshes.py", "test_degenerate.py", "test_tiles.py", "test_dispersion.py",
-              "test_footprints.py", "test_fit_textures.py", "test_objects_as_data.py",
-              "test_gradients.py", "test_bvh.py")
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(SLOW_FILES)}
-    items.sort(key=lambda item: rank.get(os.path.basename(str(item.fspath)), len(rank)))
