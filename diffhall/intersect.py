@@ -362,6 +362,14 @@ def _first_object(prims: Primitives, kind: int) -> int:
     return (0, prims.n_spheres, prims.n_spheres + prims.n_planes)[kind]
 
 
+def _node_table(prims: Primitives, h: Hierarchy, rows_of, id_of: np.ndarray) -> Array:
+    """A kind's :func:`diffhall.bvh.node_table`, each slot's id ``id_of[primitive]``
+    (-1 for an empty slot)."""
+    rows, lo, hi = rows_of(prims)
+    ids = np.where(h.order >= 0, np.asarray(id_of)[np.maximum(h.order, 0)], -1)
+    return bvh.node_table(h, lo, hi, bvh.in_slots(h, rows), ids)
+
+
 def _searched_nearest(prims: Primitives, o: Vec3, d: Vec3) -> dict:
     """Per kind searched through its hierarchy (0 spheres, 2 triangles), each ray's
     nearest root and its object, (t, index) as :func:`nearest_hit` finds them by brute
@@ -372,10 +380,8 @@ def _searched_nearest(prims: Primitives, o: Vec3, d: Vec3) -> dict:
         h = getattr(prims, field)
         if h is None:
             continue
-        rows, lo, hi = rows_of(prims)
         offset = _first_object(prims, kind)
-        ids = np.where(h.order >= 0, h.order + offset, -1)
-        table = bvh.node_table(h, lo, hi, bvh.in_slots(h, rows), ids)
+        table = _node_table(prims, h, rows_of, np.arange(offset, offset + len(h.order)))
         t, i = bvh.nearest(h, table, width, roots, o_rows, d_rows)
         out[kind] = t.reshape(shape), i.reshape(shape)
     return out
@@ -569,11 +575,8 @@ def crossings_by_group(prims: Primitives, o: Vec3, d: Vec3, t_max: Array,
         h = getattr(prims, field)
         if h is None:
             continue
-        rows, lo, hi = rows_of(prims)
         offset = _first_object(prims, kind)
-        n = rows.shape[0]
-        ids = np.where(h.order >= 0, group_of[offset:offset + n][np.maximum(h.order, 0)], -1)
-        table = bvh.node_table(h, lo, hi, bvh.in_slots(h, rows), ids)
+        table = _node_table(prims, h, rows_of, group_of[offset:])
         found = bvh.crossings(h, table, width, leaf_crossings, o_rows, d_rows, t_rows,
                               n_groups, opaque)
         counts = counts + found.T.reshape(n_groups, *shape)
