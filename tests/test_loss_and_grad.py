@@ -71,13 +71,18 @@ def _target(scene):
                      .set("lights.0.position", jnp.array([1.5, 3.5, 4.0, 1.0])))
 
 
+def _scene():
+    """gradient_scene at 4 samples per pixel, whose sample-major tiles the reverse pass
+    must undo: the tests below share its structure, so that its target's render and
+    the reference's linearised and transposed render compile once (one sample per pixel
+    is the same code with a sample axis of one, checked against central differences
+    for the whole scene by test_fresnel_hall.py and test_fresnel_conductor.py)."""
+    return gradient_scene().replace(spp=4)  # 8 x 8: tiles of 48 leave padding
+
+
 def test_every_leaf_matches_jax_grad():
-    # at 4 samples per pixel, whose sample-major tiles the reverse pass must undo; at
-    # one, the tests below check parts of the scene against jax.grad, and
-    # test_fresnel_hall.py and test_fresnel_conductor.py the whole scene against
-    # central differences
     with jax.enable_x64(True), jax.debug_nans(True):
-        scene = gradient_scene().replace(spp=4)  # 8 x 8: tiles of 48 leave padding
+        scene = _scene()
         target = _target(scene)
         loss, grad = dh.loss_and_grad(scene, target, tile_size=48)
         want_loss, want_grad = _reference(scene, target, dh.squared_error, None)
@@ -93,7 +98,7 @@ def test_every_leaf_matches_jax_grad():
 
 def test_wrt_and_a_robust_pixel_loss():
     with jax.enable_x64(True):
-        scene = gradient_scene()
+        scene = _scene()
         target = _target(scene)
         loss, grad = dh.loss_and_grad(scene, target, pixel_loss=charbonnier, wrt=materials,
                                       tile_size=40)
@@ -113,7 +118,7 @@ def test_a_shading_only_wrt_leaves_the_ray_geometry_out():
     from diffhall.gradient import _moves_rays_in, _whole_scene
 
     with jax.enable_x64(True), jax.debug_nans(True):
-        scene = gradient_scene()
+        scene = _scene()
         # the reverse pass leaves out the rays' cotangents for this part, not for others
         assert not _moves_rays_in(scene, shading)
         for moving in (_whole_scene, materials, lambda s: s.spheres, lambda s: s.cameras,
@@ -128,11 +133,14 @@ def test_a_shading_only_wrt_leaves_the_ray_geometry_out():
 
 
 def test_float32_default_is_finite_and_close():
-    scene = small_scene(16, 16, depth=2)
+    scene = _scene()
     target = dh.render(scene.set("materials.red.k_dr", 0.5))
     loss, grad = dh.loss_and_grad(scene, target, wrt=materials, tile_size=100)
-    want_loss, want_grad = _reference(scene, target, dh.squared_error, materials,
-                                      whole=False)  # float32: a program of its own
+    # against the float64 gradient of the same scene and target (the reference's
+    # program is the float64 tests'; a float32 one would be a program of its own)
+    with jax.enable_x64(True):
+        want_loss, want_grad = _reference(_scene(), jnp.asarray(target, jnp.float64),
+                                          dh.squared_error, materials)
     assert grad.k_dr.dtype == jnp.float32
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(grad))
     np.testing.assert_allclose(float(loss), float(want_loss), rtol=1e-4)
@@ -164,7 +172,7 @@ def test_target_of_the_wrong_shape_is_refused():
 
 def test_a_pixel_loss_that_is_not_per_pixel_is_refused():
     scene = small_scene(8, 6, depth=0)
-    target = dh.render(scene)
+    target = jnp.zeros((6, 8, 3))  # refused while tracing: its values play no part
     whole_mean = lambda image, target: jnp.mean((image - target) ** 2)  # noqa: E731
     with pytest.raises(ValueError, match=r"pixel_loss must map .* returned shape \(\)"):
         dh.loss_and_grad(scene, target, pixel_loss=whole_mean)
