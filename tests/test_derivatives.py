@@ -34,11 +34,13 @@ def reference():
 
 
 def _assert_close(have, want, path):
-    scale = float(jnp.max(jnp.abs(want)))
+    # in NumPy: each jnp reduction of a new shape would be a compilation of its own
+    have, want = np.asarray(have), np.asarray(want)
+    scale = float(np.max(np.abs(want)))
     assert have.shape == want.shape, path
-    assert bool(jnp.all(jnp.isfinite(have))), path
-    np.testing.assert_allclose(np.asarray(have), np.asarray(want), rtol=RTOL,
-                               atol=RTOL * max(scale, 1e-3), err_msg=path)
+    assert bool(np.all(np.isfinite(have))), path
+    np.testing.assert_allclose(have, want, rtol=RTOL, atol=RTOL * max(scale, 1e-3),
+                               err_msg=path)
 
 
 def test_every_path_at_once_equals_jacfwd(reference):
@@ -67,12 +69,22 @@ def test_one_kind_of_parameter_only(reference):
                 _assert_close(images[path], J.get(path), path)
 
 
-def test_same_array_shares_one_compilation():
+def _six_by_five():
+    """gradient_scene at 6 x 5 pixels (call in float64): a structure that the fixture's
+    and the tests' renders above do not share, and whose render only the forward mode
+    of derivative_image(s) traces before the last test."""
     scene = gradient_scene()
-    dh.derivative_image(scene, "materials.red.k_sr")
-    compiled = _along_tangents._cache_size()
-    dh.derivative_image(scene, "materials.glass.k_sr")
-    assert _along_tangents._cache_size() == compiled
+    return scene.replace(cameras=(dataclasses.replace(scene.cameras[0], width=6, height=5),))
+
+
+def test_same_array_shares_one_compilation():
+    with jax.enable_x64(True):
+        # red's k_dr: the program the last test's derivative_images then finds compiled
+        scene = _six_by_five()
+        dh.derivative_image(scene, "materials.red.k_dr")
+        compiled = _along_tangents._cache_size()
+        dh.derivative_image(scene, "materials.glass.k_dr")
+        assert _along_tangents._cache_size() == compiled
 
 
 def test_bad_paths_are_refused():
@@ -89,10 +101,8 @@ def test_reverse_mode_still_works_after_a_forward_only_trace():
     is a compilation of its own, and both modes agree: the sum over pixels of a
     derivative image is the gradient of the image's sum."""
     with jax.enable_x64(True):
-        scene = gradient_scene()
-        # a structure of its own (6 x 5 pixels): no render of it was traced before
-        scene = scene.replace(cameras=(dataclasses.replace(scene.cameras[0], width=6,
-                                                           height=5),))
+        # a structure of its own: no render of it was traced for reverse mode before
+        scene = _six_by_five()
         d_image = dh.derivative_images(scene, ["materials.red.k_dr"])
         grad = jax.grad(lambda s: jnp.sum(dh.render(s)))(scene)
         for path, x in d_image.items():
