@@ -44,13 +44,17 @@ BATCHES = {"top": (0, ROWS), "bottom": (HEIGHT - ROWS, ROWS), "image": (0, HEIGH
 """Batches of conftest's scene at depth 2 (first row, rows)."""
 
 
+# one program per batch shape: run op by op, a node compiles a few hundred small ones
+_trace_node = jax.jit(ray_tree.trace_node)
+
+
 def _existing_nodes(scene, o, d) -> list[bool]:
     """Per node in depth-first order, whether any ray of the batch exists there."""
     out = []
 
     def visit(record, level, kind):
-        out.append(bool(jnp.any(record["exists"] > 0.5)))
-        _, (reflected, transmitted), _, _ = ray_tree.trace_node(scene, record, jnp.asarray(kind))
+        out.append(bool(np.any(np.asarray(record["exists"]) > 0.5)))
+        _, (reflected, transmitted), _, _ = _trace_node(scene, record, jnp.asarray(kind))
         if level < scene.depth:
             visit(reflected, level + 1, 1)
             visit(transmitted, level + 1, 2)
@@ -70,13 +74,13 @@ def test_the_batches_skip_nodes(scene):
 def test_rays_below_a_miss_or_tir_do_not_exist(scene):
     o, d = _rays(scene, 0, HEIGHT)
     root = ray_tree.root_record(o, d, scene.n_channels)
-    _, (reflected, transmitted), _, index = ray_tree.trace_node(scene, root, jnp.asarray(0))
+    _, (reflected, transmitted), _, index = _trace_node(scene, root, jnp.asarray(0))
     hit = np.asarray(index) >= 0
     assert hit.any() and not hit.all()
     np.testing.assert_array_equal(np.asarray(reflected["exists"]), hit.astype(float))
     # no ray is spawned below a ray that does not exist, even where it hits
     dead = {**root, "exists": jnp.zeros_like(root["exists"])}
-    _, children, _, _ = ray_tree.trace_node(scene, dead, jnp.asarray(0))
+    _, children, _, _ = _trace_node(scene, dead, jnp.asarray(0))
     for child in children:
         assert not np.asarray(child["exists"]).any()
 
