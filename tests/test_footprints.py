@@ -58,13 +58,16 @@ def test_the_filtered_render_at_one_sample_is_close_to_many_samples(render_jit):
 
 def _loss_curve(filtered: bool, etas: np.ndarray) -> np.ndarray:
     scene = resting(filtered=filtered, camera=1)
-    target = dh.render(scene)  # eta = 1.52
 
     @jax.jit
-    def loss(eta):
-        return jnp.mean((dh.render(scene.set(ETA, eta)) - target) ** 2)
+    def loss(eta, target):
+        image = dh.render(scene.set(ETA, eta))
+        return jnp.mean((image - target) ** 2), image
 
-    return np.asarray([float(loss(eta)) for eta in etas])
+    # the target, the image at the scene's eta (1.52), from the same program: a render
+    # of its own would be a compilation of its own
+    _, target = loss(scene.get(ETA), jnp.zeros((24, 32, 3)))
+    return np.asarray([float(loss(eta, target)[0]) for eta in etas])
 
 
 def test_the_loss_is_continuous_in_eta():
