@@ -9,6 +9,8 @@ it where the two agree, derivatives against central differences, and the scene f
 
 from __future__ import annotations
 
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,11 +112,20 @@ def glass_scene(fresnel: str, F_sr, eta: float = 1.5, k_st: float = 0.9) -> dh.S
     )
 
 
+@jax.jit
+def _hits(scene, o, d):
+    """The fields of shading.surface_at's hits that the test reads (one program: op by
+    op, the hits compile some hundred small ones)."""
+    zero = jnp.zeros_like(o.x)
+    s = shading.surface_at(scene, intersect.primitives(scene), shading.object_materials(scene),
+                           o, d, (zero, zero))
+    return dict(hit=s.hit, N=s.N, V=s.V, eta_near=s.eta_near, eta_far=s.eta_far, F_sr=s.F_sr,
+                F_st=s.F_st)
+
+
 def test_hits_read_fr_and_f_st_times_one_minus_fr():
     with jax.enable_x64(True):
         scene = glass_scene("hall", GOLD_LIKE)
-        prims = intersect.primitives(scene)
-        mats = shading.object_materials(scene)
         # from outside at three angles, and from inside: steep (TIR) and near the normal
         o = Vec3(*map(jnp.asarray, ([0.0, 0.5, 0.9, 0.0, 0.0],
                                     [0.0, 0.0, 0.0, 0.0, 0.0],
@@ -126,9 +137,8 @@ def test_hits_read_fr_and_f_st_times_one_minus_fr():
         o = Vec3(o.x.at[3].set(0.0), o.y.at[3].set(0.8), o.z.at[3].set(0.0))
         d[3] = [0.0, 0.0, -1.0]
         d = Vec3(*map(jnp.asarray, d.T))
-        zero = jnp.zeros(5)
-        s = shading.surface_at(scene, prims, mats, o, d, (zero, zero))
-        assert bool(jnp.all(s.hit))
+        s = types.SimpleNamespace(**jax.tree.map(np.asarray, _hits(scene, o, d)))
+        assert bool(np.all(s.hit))
         for k in range(5):
             N = np.array([float(s.N.x[k]), float(s.N.y[k]), float(s.N.z[k])])
             V = np.array([float(s.V.x[k]), float(s.V.y[k]), float(s.V.z[k])])
