@@ -29,7 +29,8 @@ def reference():
     with jax.enable_x64(True):
         scene = gradient_scene()
         J = jax.jit(jax.jacfwd(lambda s: dh.render(s)))(scene)
-        J = jax.tree.map(lambda x: jnp.moveaxis(x, (0, 1, 2), (-3, -2, -1)), J)
+        # NumPy leaves: their moves and each path's lookup are no compilations
+        J = jax.tree.map(lambda x: np.moveaxis(np.asarray(x), (0, 1, 2), (-3, -2, -1)), J)
         return scene, J
 
 
@@ -54,7 +55,7 @@ def test_every_path_at_once_equals_jacfwd(reference):
         # not trivially equal: both kinds of parameter move the image
         for path in ("materials.glass.eta", "objects.0.center", "cameras.default.eye",
                      "materials.red.k_dr", "lights.1.position", "medium.T"):
-            assert float(jnp.max(jnp.abs(images[path]))) > 1e-3, path
+            assert float(np.max(np.abs(images[path]))) > 1e-3, path
 
 
 def test_one_kind_of_parameter_only(reference):
