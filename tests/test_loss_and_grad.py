@@ -133,14 +133,16 @@ def test_a_shading_only_wrt_leaves_the_ray_geometry_out():
 
 
 def test_float32_default_is_finite_and_close():
-    scene = _scene()
-    target = dh.render(scene.set("materials.red.k_dr", 0.5))
-    loss, grad = dh.loss_and_grad(scene, target, wrt=materials, tile_size=100)
-    # against the float64 gradient of the same scene and target (the reference's
-    # program is the float64 tests'; a float32 one would be a program of its own)
+    # against the float64 gradient of the same scene and target: the float64 tests'
+    # programs render the target and the reference (float32 ones would be programs of
+    # their own); the target is the float64 image rounded to float32
     with jax.enable_x64(True):
-        want_loss, want_grad = _reference(_scene(), jnp.asarray(target, jnp.float64),
-                                          dh.squared_error, materials)
+        scene = _scene()
+        target = dh.render(scene.set("materials.red.k_dr", 0.5))
+        want_loss, want_grad = _reference(scene, target, dh.squared_error, materials)
+    scene = _scene()
+    loss, grad = dh.loss_and_grad(scene, jnp.asarray(target, jnp.float32), wrt=materials,
+                                  tile_size=100)
     assert grad.k_dr.dtype == jnp.float32
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(grad))
     np.testing.assert_allclose(float(loss), float(want_loss), rtol=1e-4)
