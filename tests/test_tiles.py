@@ -78,17 +78,21 @@ def test_tile_sizes_round_up_to_whole_vectors(scene):
 
 def test_tiled_derivatives_equal_untiled(scene):
     """Both modes with respect to every leaf (materials, lights, geometry, camera)."""
-    image_u, forward_u, grad_u = _derivatives(scene, _ones(scene), tile_size=dh.DEFAULT_TILE_SIZE)
-    image_t, forward_t, grad_t = _derivatives(scene, _ones(scene), tile_size=TILE)
+    ones = _ones(scene)
+    # the results in NumPy: the comparisons below are no compilations of their own
+    image_u, forward_u, grad_u = jax.tree.map(
+        np.asarray, _derivatives(scene, ones, tile_size=dh.DEFAULT_TILE_SIZE))
+    image_t, forward_t, grad_t = jax.tree.map(np.asarray,
+                                              _derivatives(scene, ones, tile_size=TILE))
     np.testing.assert_allclose(image_t, image_u, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(forward_t, forward_u, rtol=1e-5,
-                               atol=1e-6 * float(jnp.abs(forward_u).max()))
+                               atol=1e-6 * float(np.abs(forward_u).max()))
     for (path, u), t in zip(jax.tree_util.tree_leaves_with_path(grad_u),
                             jax.tree.leaves(grad_t), strict=True):
-        scale = float(jnp.abs(u).max()) if u.size else 0.0
+        scale = float(np.abs(u).max()) if u.size else 0.0
         np.testing.assert_allclose(t, u, rtol=1e-5, atol=1e-6 * max(scale, 1.0),
                                    err_msg=jax.tree_util.keystr(path))
-    assert float(jnp.abs(grad_u.materials.k_dr).min()) > 0.0  # gradients are not all 0
+    assert float(np.abs(grad_u.materials.k_dr).min()) > 0.0  # gradients are not all 0
 
 
 def test_derivative_image_of_a_scalar(scene):
