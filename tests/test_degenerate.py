@@ -243,22 +243,24 @@ def test_zero_transmittance():
 
 def test_transmittance_above_one_over_long_rays():
     """T > 1 (allowed by docs/model.md) over a long ray would overflow T^dist to inf: a
-    mirror floor reflects the camera rays up to a ceiling 1000 away through a medium
-    with T = 1.17 (1.17^1000 ~ 1e68). The capped power keeps everything finite."""
-    scene = dh.make_scene(
-        cameras=dh.make_camera([0.0, 1.0, 3.0], [0.0, 0.0, 0.0], 30.0, 3, 3),
-        materials={"mirror": dict(k_dr=0.5, k_sr=0.5), "ceiling": dict(k_dr=1.0)},
-        objects=[
-            dict(type="plane", point=[0.0, 0.0, 0.0], normal=[0.0, 1.0, 0.0],
-                 material="mirror"),
-            dict(type="plane", point=[0.0, 1000.0, 0.0], normal=[0.0, -1.0, 0.0],
-                 material="ceiling"),
-        ],
-        lights=[dict(position=[0.0, 10.0, 0.0, 1.0], color=1.0)],
-        ambient=0.1,
-        medium_T=1.17,
-        depth=1,
-    )
+    mirror floor reflects the camera rays up to a ceiling some 1000 to 1150 away through
+    a medium with T = 1.17 (1.17^1000 ~ 1e68). The capped power keeps everything finite.
+    The ceiling is the base scene's sphere, grown to radius 400 and centred 1400 along
+    the centre ray's reflection, so that every reflected ray meets it (they spread some
+    14 degrees about that one, under the 16.6 the sphere subtends): the shared
+    structure, so no compile of a render of its own."""
+    reflected = np.array([0.0, 1.0, -3.0]) / np.sqrt(10.0)  # the centre ray's, off (0, 0, 0)
+    scene = degenerate({
+        "cameras.default.eye": [0.0, 1.0, 3.0], "cameras.default.look_at": [0.0, 0.0, 0.0],
+        "cameras.default.fov": 30.0,
+        "objects.0.center": (1400.0 * reflected).tolist(), "objects.0.radius": 400.0,
+        "objects.1.point": [0.0, 0.0, 0.0],
+        "materials.glass.k_dr": 1.0, "materials.glass.k_sr": 0.0,  # the ceiling
+        "materials.glass.k_st": 0.0,
+        "materials.floor.k_dr": 0.5, "materials.floor.k_sr": 0.5,  # the mirror
+        "materials.floor.k_st": 0.0, "materials.floor.F_dr": 1.0,
+        "lights.0.position": [0.0, 10.0, 0.0, 1.0], "lights.1.color": 0.0,
+        "medium.T": 1.17})
     image, _, _ = check(scene)
     # the reflected ceiling is amplified up to the cap, not to inf
     assert float(image.max()) > 1e10
