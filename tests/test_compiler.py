@@ -42,10 +42,13 @@ def test_region_analysis_changes_no_value_of_the_render_or_its_gradient():
     # copy insertion decides where buffers are copied, not what is computed: the same
     # numbers, to the bit (the vector width, by contrast, changes roundings)
     scene = small_scene(24, 16)
-    target = dh.render(scene.set("materials.red.k_dr", 0.5))
+    plain_render = jax.jit(dh.render, compiler_options={})
+    # the target from the plain render compared below (a top-level dh.render would be a
+    # compile of its own)
+    target = plain_render(scene.set("materials.red.k_dr", 0.5))
     outputs = []
     for options in ({}, REGION):
-        render = jax.jit(dh.render, compiler_options=options)
+        render = jax.jit(dh.render, compiler_options=options) if options else plain_render
         loss_and_grad = jax.jit(lambda s: dh.loss_and_grad(s, target, wrt=_materials),
                                 compiler_options=options)
         outputs.append(jax.tree.leaves((render(scene), loss_and_grad(scene))))
