@@ -152,7 +152,8 @@ def test_derivatives_of_eta_and_kappa_equal_central_differences():
 
 
 def test_a_fit_recovers_n_and_kappa_of_a_metal_sphere():
-    truth = dh.loads_scene(GOLD.replace("width = 16\nheight = 16", "width = 24\nheight = 24"))
+    # GOLD's 16 x 16 pixels: the target is test_the_scene_file's render (one compile)
+    truth = dh.loads_scene(GOLD)
     target = dh.render(truth)
     free = ["materials.metal.eta", "materials.metal.kappa"]
     n, k = (np.asarray(truth.get(p)) for p in free)
