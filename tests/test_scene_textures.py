@@ -124,9 +124,10 @@ background = { image = "sky.npy", rotate = 30.0 }
          * np.asarray(right) + (1 - 2 * py / cam.height) * t * np.asarray(up))
     d = d / np.linalg.norm(d)
     spread = 2 * t / cam.height
-    levels = textures.mip_levels(jnp.asarray(np.load(SKY)))
-    expected = textures.environment_lookup(levels, Vec3(*map(jnp.asarray, d)),
-                                           jnp.asarray(30.0), jnp.asarray(spread))
+    # jitted: the same lookup in one compile, not a hundred op by op
+    expected = jax.jit(lambda sky, d, rotate, spread: textures.environment_lookup(
+        textures.mip_levels(sky), Vec3(*d), rotate, spread))(
+        jnp.asarray(np.load(SKY)), jnp.asarray(d), jnp.asarray(30.0), jnp.asarray(spread))
     np.testing.assert_allclose(image[5, 6], [float(c) for c in expected], rtol=1e-4)
     assert scene.get("background").shape == (64, 128, 3)
 
