@@ -4,6 +4,7 @@ gradients of vertex positions, and meshes read from OBJ files through scene file
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import equinox as eqx
@@ -116,15 +117,11 @@ def test_hits_on_a_smooth_mesh_interpolate_the_normals_and_know_the_inside():
         d = rng.normal(size=(200, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         o = np.where(np.arange(200)[:, None] < 100, -3.0 * d, 0.0)  # outside in; centre out
-        prims = intersect.primitives(scene)
-        mats = shading.object_materials(scene)
-        zero = jnp.zeros(200)
-        s = shading.surface_at(scene, prims, mats, Vec3.of(jnp.asarray(o)),
-                               Vec3.of(jnp.asarray(d)), (zero, zero))
-        index = np.asarray(s.index).astype(int)  # no sphere or plane: the triangle
+        # one compiled program, not some hundred eager ops each compiled on its own
+        index, P, N, eta_near = (np.asarray(x) for x in _surface(scene, jnp.asarray(o),
+                                                                  jnp.asarray(d)))
+        index = index.astype(int)  # no sphere or plane: the triangle
         assert np.all(index >= 0)
-        P = np.asarray(s.P.array())
-        N = np.asarray(s.N.array())
         normals = mesh_file_normals(v, f)
         for k in range(200):
             tri = f[index[k]]
@@ -133,8 +130,16 @@ def test_hits_on_a_smooth_mesh_interpolate_the_normals_and_know_the_inside():
             n /= np.linalg.norm(n)
             n = n if n @ (-d[k]) >= 0 else -n
             np.testing.assert_allclose(N[k], n, atol=1e-9)
-        eta_near = np.asarray(s.eta_near)
         assert np.all(eta_near[:100] == 1.0) and np.all(eta_near[100:] == 1.5)
+
+
+@jax.jit
+def _surface(scene, o, d):
+    """surface_at's index, P, N and eta_near for rays (o, d) of zero cone."""
+    zero = jnp.zeros(o.shape[0], o.dtype)
+    s = shading.surface_at(scene, intersect.primitives(scene), shading.object_materials(scene),
+                           Vec3.of(o), Vec3.of(d), (zero, zero))
+    return s.index, s.P.array(), s.N.array(), s.eta_near
 
 
 def mesh_file_normals(v, f):
@@ -180,13 +185,37 @@ def test_an_icosphere_renders_like_the_sphere_closer_as_it_is_subdivided():
     assert errors[1] < 0.85 * errors[0] and errors[2] < 0.85 * errors[1], errors
 
 
+_PLACEMENT = ("vertices", "translate", "scale", "rotate")
+
+
+def _moved(scene, directions, h):
+    """``scene`` with each placement field n moved by h[i] * directions[n]."""
+    tri = scene.triangles
+    tri = eqx.tree_at(lambda t: tuple(getattr(t, n) for n in _PLACEMENT), tri,
+                      tuple(getattr(tri, n) + h[i] * directions[n]
+                            for i, n in enumerate(_PLACEMENT)))
+    return eqx.tree_at(lambda s: s.triangles, scene, tri)
+
+
+@functools.partial(jax.jit, compiler_options=dh.COMPILER_OPTIONS or None)
+def _image_and_tangents(scene, directions, h):
+    """The render at h and its derivative images along each h[i] (jacfwd's layout):
+    one program for the forward derivative and for every central difference."""
+    def render(h):
+        image = dh.render(_moved(scene, directions, h))
+        return image, image  # the image once, from the primal of jacfwd's JVPs
+
+    tangents, image = jax.jacfwd(render, has_aux=True)(h)
+    return image, tangents
+
+
 def test_vertex_and_placement_gradients_match_central_differences():
     """The derivative images of a flat (faceted) cube's vertex positions and of its
     placement (translate, scale, rotate), each moved along a random direction, in
     forward mode and by loss_and_grad's reverse pass, against float64 central
     differences at the pixels where those are smooth."""
     v, f = mesh_shapes.cube()
-    names = ("vertices", "translate", "scale", "rotate")
+    names = _PLACEMENT
     with jax.enable_x64(True):
         scene = one_object_scene(dict(type="mesh", vertices=v * 0.7, faces=f, material="red",
                                       translate=[0.1, 0.0, -0.1], scale=[1.0, 0.9, 1.1],
@@ -197,22 +226,17 @@ def test_vertex_and_placement_gradients_match_central_differences():
         directions["scale"] = 0.3 * directions["scale"]
         directions["rotate"] = 20.0 * directions["rotate"]  # degrees
 
-        def moved(h):
-            tri = scene.triangles
-            tri = eqx.tree_at(lambda t: tuple(getattr(t, n) for n in names), tri,
-                              tuple(getattr(tri, n) + h[i] * directions[n]
-                                    for i, n in enumerate(names)))
-            return eqx.tree_at(lambda s: s.triangles, scene, tri)
+        def render_at(h):
+            return np.asarray(_image_and_tangents(scene, directions, jnp.asarray(h))[0])
 
-        tangents = np.asarray(jax.jacfwd(lambda h: dh.render(moved(h)))(jnp.zeros(4)))
+        tangents = np.asarray(_image_and_tangents(scene, directions, jnp.zeros(4))[1])
         assert np.isfinite(tangents).all()
         h = 1e-5
         for i, name in enumerate(names):
             step = np.eye(4)[i]
 
             def difference(h):
-                return (np.asarray(dh.render(moved(h * step)))
-                        - np.asarray(dh.render(moved(-h * step)))) / (2 * h)
+                return (render_at(h * step) - render_at(-h * step)) / (2 * h)
 
             fd, fd_half = difference(h), difference(h / 2)
             smooth = np.all(np.abs(fd - fd_half) < 1e-4, axis=-1)
@@ -222,11 +246,11 @@ def test_vertex_and_placement_gradients_match_central_differences():
             np.testing.assert_allclose(tangent[smooth], fd[smooth], atol=1e-6, rtol=1e-5,
                                        err_msg=name)
         # reverse mode: the gradient of a loss along all four directions at once
-        target = np.asarray(dh.render(moved(jnp.full(4, 0.02))))
+        target = render_at(np.full(4, 0.02))
         _, grad = dh.loss_and_grad(scene, target, wrt=lambda s: s.triangles)
 
         def loss(h):
-            return float(jnp.mean((dh.render(moved(jnp.full(4, h))) - target) ** 2))
+            return float(np.mean((render_at(np.full(4, h)) - target) ** 2))
 
         slope = sum(float(jnp.sum(getattr(grad, n) * directions[n])) for n in names)
         fd_loss = (loss(h) - loss(-h)) / (2 * h)
