@@ -302,10 +302,12 @@ def test_a_fit_traces_the_renderer_once(solver, monkeypatch):
         return trace_rays(*args, **kwargs)
 
     build, true, start, free, _ = PROBLEMS["a_plastic"]
-    target = dh.render(build(**true, width=24))
-    jax.clear_caches()  # compiled in an earlier test: traced anew here
+    target = dh.render(build(**true))
+    # compiled in an earlier test (the recovery test's size): traced anew here, the
+    # compiled programs read back from the suite's compilation cache
+    jax.clear_caches()
     monkeypatch.setattr(sys.modules["diffhall.render"], "trace_rays", counted)
-    result = fitting.fit(build(**start, width=24), target, free, solver=solver,
+    result = fitting.fit(build(**start), target, free, solver=solver,
                          max_steps=200, progress=False)
     assert len(traces) == 1
     assert result.history[-1] < 1e-3 * result.history[0]
