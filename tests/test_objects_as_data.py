@@ -3,6 +3,8 @@ and many objects render and differentiate as a few do."""
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -98,6 +100,18 @@ def test_the_gathered_and_the_chained_lookups_render_the_same_image(many, monkey
     np.testing.assert_array_equal(chained, gathered)
 
 
+@functools.partial(jax.jit, compiler_options=dh.COMPILER_OPTIONS or None)
+def _plain_value_and_grad(scene, materials, target):
+    """jax.value_and_grad of the mean squared error of the render with ``materials``,
+    with the image: one program (eagerly, the render's linearisation and its
+    transpose compile apart)."""
+    def plain(materials):
+        image = dh.render(scene.replace(materials=materials))
+        return jnp.mean((image - target) ** 2), image
+
+    return jax.value_and_grad(plain, has_aux=True)(materials)
+
+
 def test_many_objects_gradient_matches_jax_grad(many):
     """loss_and_grad's hand-written reverse pass (materials summed per object through
     probes, shadow factors per object) equals jax.grad of the same loss, with 11
@@ -105,14 +119,14 @@ def test_many_objects_gradient_matches_jax_grad(many):
     with jax.enable_x64(True):
         scene = jax.tree.map(lambda x: x.astype(jnp.float64)
                              if jnp.issubdtype(x.dtype, jnp.floating) else x, many)
-        target = dh.render(scene.set("materials.glass.k_st", 0.6)) + 0.01
+        # the target is the primal of the same compiled program that gives jax.grad
+        moved = scene.set("materials.glass.k_st", 0.6).materials
+        c = scene.cameras[0]
+        zero = jnp.zeros((c.height, c.width, scene.n_channels), scene.ambient.dtype)
+        (_, image), _ = _plain_value_and_grad(scene, moved, zero)
+        target = image + 0.01
         loss, grad = dh.loss_and_grad(scene, target, wrt=lambda s: s.materials)
-
-        def plain(materials):
-            s = scene.replace(materials=materials)
-            return jnp.mean((dh.render(s) - target) ** 2)
-
-        want_loss, want = jax.value_and_grad(plain)(scene.materials)
+        (want_loss, _), want = _plain_value_and_grad(scene, scene.materials, target)
         np.testing.assert_allclose(loss, want_loss, rtol=1e-10)
         for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(want)):
             np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-10)
