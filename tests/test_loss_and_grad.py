@@ -10,7 +10,6 @@ pass leaves the ray geometry out), a scene with nothing to hit.
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,26 +31,21 @@ def materials(scene):
     return scene.materials
 
 
-def _reference(scene, target, pixel_loss, wrt, whole=True):
-    """jax.value_and_grad of the same loss of one untiled render.
-
-    With ``whole``, with respect to the whole scene, then the part of that gradient
-    that ``wrt`` picks: ``wrt`` picks leaves of the scene, so the derivative with
-    respect to them is their part of the whole gradient, and the float64 tests share
-    one linearised and transposed render per scene structure (JAX caches them by the
-    render's jaxpr and which of its inputs are differentiated). Without, with respect
-    to the part alone."""
+def _reference(scene, target, pixel_loss, wrt):
+    """jax.value_and_grad of the same loss of one untiled render, with respect to the
+    whole scene, then the part of that gradient that ``wrt`` picks: ``wrt`` picks
+    leaves of the scene, so the derivative with respect to them is their part of the
+    whole gradient, and the float64 tests share one linearised and transposed render
+    per scene structure (JAX caches them by the render's jaxpr and which of its inputs
+    are differentiated)."""
     C = target.shape[-1]
 
-    def loss(part):
-        s = part if wrt is None or whole else eqx.tree_at(wrt, scene, part)
+    def loss(s):
         image = dh.render(s, tile_size=10_000)
         return jnp.mean(pixel_loss(image.reshape(-1, C), target.reshape(-1, C)))
 
-    if wrt is None or not whole:
-        return jax.value_and_grad(loss)(scene if wrt is None else wrt(scene))
     value, grad = jax.value_and_grad(loss)(scene)
-    return value, wrt(grad)
+    return value, grad if wrt is None else wrt(grad)
 
 
 def _assert_same(grad, reference):
