@@ -8,11 +8,12 @@ from typing import Any
 
 def in_notebook() -> bool:
     """Whether this process is a Jupyter kernel."""
-    try:
-        from IPython import get_ipython
-    except ImportError:
+    # a kernel has imported IPython already; importing it here to ask would cost a
+    # command-line fit some 0.4 s
+    ipython = sys.modules.get("IPython")
+    if ipython is None or not hasattr(ipython, "get_ipython"):
         return False
-    shell = get_ipython()
+    shell = ipython.get_ipython()
     return shell is not None and "IPKernelApp" in getattr(shell, "config", {})
 
 
