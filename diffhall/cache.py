@@ -21,6 +21,7 @@ program is compiled, never lost.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tempfile
@@ -86,6 +87,22 @@ def _checked(data: bytes) -> bytes | None:
     return value if hashlib.sha256(value).digest() == data[len(_MAGIC):head] else None
 
 
+_fresh = threading.local()
+
+
+@contextlib.contextmanager
+def fresh_compiles():
+    """Within it (in this thread), JAX's cache finds nothing and compiles anew (and
+    stores what it compiled, as always): for programs that are serialised again, which
+    XLA cannot do for a CPU executable that was itself loaded from a serialisation
+    (it runs, then fails on a missing kernel in the process that loads it)."""
+    _fresh.on = True
+    try:
+        yield
+    finally:
+        _fresh.on = False
+
+
 class FolderCache:
     """JAX's cache interface (``get``, ``put``) on a folder, safe to share between
     processes (see the module's docstring). Any failure is a miss or a skipped write
@@ -100,7 +117,7 @@ class FolderCache:
         _warn_once(f"cannot {what} {self.path} ({type(err).__name__}: {err})")
 
     def get(self, key: str) -> bytes | None:
-        if self._failed or not key:
+        if self._failed or not key or getattr(_fresh, "on", False):
             return None
         file = self.path / f"{key}{_SUFFIX}"
         try:

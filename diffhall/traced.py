@@ -1,20 +1,22 @@
-"""Traced programs kept on disk beside the compiled ones (docs/cache.md): a second
-process with the same scene structure neither compiles nor traces its render or its
-fit's Jacobian again.
+"""Compiled programs kept on disk whole, traced and lowered (docs/cache.md): a second
+process with the same scene structure neither traces, lowers nor compiles its render
+or its fit's Jacobian again.
 
 JAX's persistent cache stores what XLA compiled, under a key of the program's HLO;
-to know that HLO, a process must first trace its Python functions, which for the
-ray tree takes seconds. :func:`call` runs a function through a ``jax.export`` of it,
-serialised in the ``traced`` folder of the compilation cache under a key of
-everything that decides what the trace gives: the arguments' structure (pytree
-definitions, static fields included), shapes and dtypes, the caller's static
-arguments, the source of the diffhall and fitting packages (a program traced by other
-code is never reused), the jax and jaxlib versions, ``jax_enable_x64``, the backend,
-and the ``JAX_*`` and ``XLA_*`` environment. Entries are written whole (a temporary
-name renamed into place) with a checksum; a damaged or unreadable one is traced
-again, with one :class:`diffhall.cache.CacheWarning`.
+to know that HLO, a process must first trace its Python functions (seconds, for the
+ray tree) and lower them to HLO (a few tenths of a second). :func:`call` compiles a
+function once and keeps the executable (``jax.experimental.serialize_executable``)
+in the ``traced`` folder of the compilation cache, under a key of everything that
+decides the program: the arguments' structure (pytree definitions, static fields
+included), shapes and dtypes, the caller's static arguments, the compiler options,
+the source of the diffhall and fitting packages (a program traced by other code is
+never reused), the jax and jaxlib versions, ``jax_enable_x64``, the devices (on a
+CPU, its instruction-set extensions too) and the ``JAX_*`` and ``XLA_*``
+environment. Entries are written whole (a temporary name renamed into place) with a
+checksum; a damaged or unloadable one is compiled again, with one
+:class:`diffhall.cache.CacheWarning`.
 
-The command line keeps traced programs (:func:`kept`, around each command): it is
+The command line keeps its programs so (:func:`kept`, around each command): it is
 where a process starts for one render or one fit. In Python, ``with
 diffhall.traced.kept():`` does the same; elsewhere, and for calls under ``jit``,
 ``grad`` or ``vmap`` (the arguments are tracers) or where the cache is off, the
@@ -26,6 +28,8 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import pickle
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -35,15 +39,15 @@ import jax
 from . import cache
 
 FOLDER = "traced"
-"""The folder, in the compilation cache's, that holds the traced programs."""
+"""The folder, in the compilation cache's, that holds the kept programs."""
 
-_programs: dict[str, Callable] = {}  # key -> the loaded program, jitted, in this process
+_programs: dict[str, Callable] = {}  # key -> the loaded program, in this process
 _active: list[bool] = []
 
 
 @contextlib.contextmanager
 def kept():
-    """Within it, :func:`call` keeps and reuses traced programs."""
+    """Within it, :func:`call` keeps and reuses compiled programs."""
     _active.append(True)
     try:
         yield
@@ -52,8 +56,10 @@ def kept():
 
 
 def active() -> bool:
-    """Whether traced programs are kept here (inside :func:`kept`)."""
+    """Whether compiled programs are kept here (inside :func:`kept`)."""
     return bool(_active)
+
+
 _source: list[str] = []
 
 
@@ -70,16 +76,43 @@ def _source_digest() -> str:
     return _source[0]
 
 
-def program_key(name: str, treedef: Any, leaves: list, static: tuple) -> str:
-    """The key of a traced program (see the module's docstring)."""
+_machine: list[tuple] = []
+
+
+def _machine_key() -> tuple:
+    """What a compiled program depends on beyond jax's versions: the devices, and on a
+    CPU its instruction-set extensions (XLA compiles for the host's, so a folder shared
+    between machines must not hand one machine's program to another)."""
+    if not _machine:
+        device = jax.devices()[0]
+        flags = ""
+        if device.platform == "cpu":
+            try:
+                with open("/proc/cpuinfo") as f:
+                    flags = next((line for line in f if line.startswith(("flags", "Features"))),
+                                 "")
+            except OSError:
+                import platform
+
+                flags = platform.processor() or platform.machine()
+        _machine.append((device.platform, device.device_kind,
+                         getattr(device.client, "platform_version", ""), jax.device_count(),
+                         hashlib.sha256(flags.encode()).hexdigest()))
+    return _machine[0]
+
+
+def program_key(name: str, treedef: Any, leaves: list, static: tuple,
+                compiler_options: dict | None = None) -> str:
+    """The key of a compiled program (see the module's docstring)."""
     import jaxlib
 
     environment = sorted((k, v) for k, v in os.environ.items()
                          if k.startswith(("JAX_", "XLA_")))
     parts = (name, repr(treedef),
              [(tuple(x.shape), str(x.dtype)) for x in leaves],
-             repr(static), _source_digest(), jax.__version__, jaxlib.__version__,
-             bool(jax.config.jax_enable_x64), jax.default_backend(), environment)
+             repr(static), sorted((compiler_options or {}).items()), _source_digest(),
+             jax.__version__, jaxlib.__version__, bool(jax.config.jax_enable_x64),
+             _machine_key(), environment)
     return hashlib.sha256(repr(parts).encode()).hexdigest()
 
 
@@ -93,15 +126,94 @@ def _store() -> cache.FolderCache | None:
     return cache.FolderCache(path)
 
 
+_UNSTORABLE = b"diffhall: a program that cannot be stored\n"
+"""What the store holds for a program it cannot hold (see :func:`_kept`)."""
+
+
+def _initialize_lapack() -> None:
+    """Give LAPACK's kernels the addresses a program calls them by. JAX does it when it
+    lowers a linear-algebra operation; a process that loads a stored program lowers
+    none, and the program would call through null pointers (a crash)."""
+    from jax._src.lax import linalg
+
+    linalg.initialize_lapack()
+
+
+def _custom_calls(compiled: Any) -> set[str]:
+    """The custom-call targets (kernels outside XLA) the compiled program calls."""
+    return set(re.findall(r'custom_call_target="([^"]+)"', compiled.as_text()))
+
+
+def _loaded(data: bytes, key: str) -> Callable | None:
+    """The compiled program ``data`` holds, loaded; None where it cannot be loaded (a
+    damaged entry: one warning)."""
+    from jax.experimental import serialize_executable
+
+    try:
+        payload, in_tree, out_tree, lapack = pickle.loads(data)
+        if lapack:
+            _initialize_lapack()
+        return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+    except Exception as err:  # noqa: BLE001 - any damage is a miss, compiled again
+        cache._warn_once(f"stored program {key[:12]} cannot be loaded "
+                         f"({type(err).__name__}); tracing and compiling it again")
+        return None
+
+
+def _flat(fn: Callable, treedef: Any, compiler_options: dict | None) -> Callable:
+    """``fn`` as a jitted function of its arguments' leaves."""
+    def flat(*xs):
+        return fn(*jax.tree.unflatten(treedef, xs))
+
+    return jax.jit(flat, compiler_options=compiler_options)
+
+
+def _compiled(program: Callable, leaves: list) -> Any:
+    """``program`` (jitted) compiled for arguments like ``leaves``, by XLA itself."""
+    specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
+    lowered = program.lower(*specs)
+    # what is serialised must not be a program loaded from JAX's cache: XLA cannot
+    # serialise a loaded CPU program whole (another process running it misses kernels)
+    with cache.fresh_compiles():
+        return lowered.compile()
+
+
+def _kept(store: cache.FolderCache, key: str, compiled: Any) -> bool:
+    """Store ``compiled`` under ``key``, where a later process can run it; False
+    where that cannot be done (then :data:`_UNSTORABLE` is stored)."""
+    from jax.experimental import serialize_executable
+
+    targets = _custom_calls(compiled)
+    lapack = {t for t in targets if t.startswith("lapack_")}
+    data = _UNSTORABLE
+    if not targets - lapack:
+        # (other kernels are registered by whatever lowers their operations, unknown
+        # here: a program that calls them is traced in each process)
+        try:
+            payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+            # a pytree node whose static data does not survive pickling (a sentinel
+            # object, say) would come back as another tree
+            if pickle.loads(pickle.dumps(out_tree)) != out_tree:
+                raise TypeError(f"its output's structure does not survive pickling: "
+                                f"{out_tree}")
+            data = pickle.dumps((payload, in_tree, out_tree, bool(lapack)))
+        except Exception as err:  # noqa: BLE001 - not kept: traced in each process
+            cache._warn_once(f"compiled program {key[:12]} cannot be stored "
+                             f"({type(err).__name__}: {err})")
+    store.put(key, data)
+    return data is not _UNSTORABLE
+
+
 def call(name: str, fn: Callable, *args: Any, static: tuple = (),
          compiler_options: dict | None = None) -> Any:
-    """``fn(*args)``, by a traced program kept on disk where that is possible.
+    """``fn(*args)``, by a compiled program kept on disk where that is possible.
 
     ``fn`` is a function of the pytrees ``args`` whose leaves are arrays (its other
     arguments bound, and named in ``static``, which goes into the key), with no
     host callbacks and no ``jax.jit`` of its own that sets compiler options (a nested
-    jit may not); ``compiler_options`` are the program's. ``name`` names the program
-    in its key."""
+    jit may not), returning arrays in tuples, lists or dicts (the output's structure
+    is stored too); ``compiler_options`` are the program's. ``name`` names the
+    program in its key."""
     leaves, treedef = jax.tree.flatten(args)
     if not active() or any(isinstance(x, jax.core.Tracer) or not hasattr(x, "shape")
                            for x in leaves):
@@ -109,37 +221,22 @@ def call(name: str, fn: Callable, *args: Any, static: tuple = (),
     store = _store()
     if store is None:
         return jax.jit(fn, compiler_options=compiler_options)(*args)
-    key = program_key(name, treedef, leaves, static)
+    key = program_key(name, treedef, leaves, static, compiler_options)
     program = _programs.get(key)
     if program is None:
-        exported = None
         data = store.get(key)
-        if data is not None:
-            try:
-                exported = jax.export.deserialize(bytearray(data))
-            except Exception as err:  # noqa: BLE001 - any damage is a miss, traced again
-                cache._warn_once(f"traced program {key[:12]} cannot be read "
-                                 f"({type(err).__name__}); tracing it again")
-        if exported is None:
-            def flat(*xs):
-                return fn(*jax.tree.unflatten(treedef, xs))
-
-            specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
-            exported = jax.export.export(jax.jit(flat))(*specs)
-            try:
-                data = exported.serialize()
-            except Exception as err:  # noqa: BLE001 - not kept: used in this process only
-                cache._warn_once(f"traced program {key[:12]} cannot be serialised "
-                                 f"({type(err).__name__}: {err})")
-            else:
-                store.put(key, data)
-        program = jax.jit(exported.call, compiler_options=compiler_options)
+        if data == _UNSTORABLE:
+            program = _flat(fn, treedef, compiler_options)  # from JAX's cache
+        elif data is not None:
+            program = _loaded(data, key)
+        if program is None:
+            program = _compiled(_flat(fn, treedef, compiler_options), leaves)
+            _kept(store, key, program)
         _programs[key] = program
-    # the program takes its arguments' dtypes strongly (a weakly typed scalar, a Python
-    # number's, would make jit compile it again)
+    # the program takes its arguments' dtypes strongly (a weakly typed scalar's too)
     strong = [jax.numpy.asarray(x, dtype=x.dtype) if getattr(x, "weak_type", False) else x
               for x in leaves]
-    # on one device, committed: arguments that differ only in that compile again
+    # on the one device it was compiled for
     return program(*jax.device_put(strong, jax.devices()[0]))
 
 

@@ -190,8 +190,7 @@ def _start(solver, fn, y0, args):
     return _state_leaves(state, where), where, terminate, result, state.y_eval
 
 
-@_jit
-def _step(solver, fn, y, args, leaves, where, good_y):
+def _step_of(solver, fn, y, args, leaves, where, good_y):
     """One solver step from ``y``: the new y, state leaves, whether to stop, the
     result, the mean squared residual, the last y with finite residuals, and the
     point the next step evaluates."""
@@ -208,6 +207,30 @@ def _step(solver, fn, y, args, leaves, where, good_y):
     good_y = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.isfinite(loss), a, b),
                                     y, good_y)
     return y, _state_leaves(state, where), terminate, result, loss, good_y, state.y_eval
+
+
+_step = _jit(_step_of)
+
+
+def _stepped(solver, fn, y, args, leaves, where, good_y):
+    """:func:`_step`; in the command line, by a compiled program kept on disk."""
+    if not traced.active():
+        return _step(solver, fn, y, args, leaves, where, good_y)
+
+    def step(y, args, leaves, good_y):
+        out = _step_of(solver, fn, y, args, leaves, where, good_y)
+        # the result as its array: an enumeration's node does not survive pickling
+        return out[:3] + (out[3]._value,) + out[4:]
+
+    # the solver and the residuals' function are static: their printed form, values of
+    # their arrays included, goes into the key
+    static = (eqx.tree_pformat(solver, short_arrays=False),
+              eqx.tree_pformat(fn, short_arrays=False), where)
+    out = traced.call("fit-step", step, y, args, leaves, good_y, static=static,
+                      compiler_options=None)
+    result = jax.tree_util.tree_unflatten(
+        jax.tree_util.tree_structure(optx.RESULTS.successful), [out[3]])
+    return out[:3] + (result,) + out[4:]
 
 
 class _Evaluation:
@@ -256,16 +279,21 @@ def _solve(solver, fn, y0, args, max_steps, on_step=None, at_y0=None):
     z0 = flat0 / scale
     leaves, where, terminate, result, z_eval = _start(solver, linear, z0, expansion(at_y0))
     z = good_z = z0
-    at_y = at_good = at_y0
+    at_y = at_good = at_last = at_y0
     losses, ys, steps = [], [], 0
     while (steps < max_steps and not bool(terminate)
            and bool(result == optx.RESULTS.successful)):
-        if not at_y.at(to_y(z_eval)):
-            at_eval = _Evaluation(fn, to_y(z_eval), args)
-            made += 1
-        else:
+        y_eval = to_y(z_eval)
+        if at_y.at(y_eval):
             at_eval = at_y
-        z, leaves, terminate, result, loss, good_z, z_eval = _step(
+        elif at_last.at(y_eval):
+            # a rejected step can propose the point it proposed before (near a float
+            # floor, the damped step barely shrinks): evaluated once
+            at_eval = at_last
+        else:
+            at_eval = at_last = _Evaluation(fn, y_eval, args)
+            made += 1
+        z, leaves, terminate, result, loss, good_z, z_eval = _stepped(
             solver, linear, z, expansion(at_eval), leaves, where, good_z)
         if at_eval.at(to_y(z)):  # the step accepted the point it evaluated
             at_y = at_eval

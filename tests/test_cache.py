@@ -142,9 +142,12 @@ def test_a_second_process_compiles_nothing_and_results_do_not_change(tmp_path):
     assert a.files == b.files and len(a.files) == 6
     for name in a.files:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-    # a damaged traced program is traced again, with one warning, to the same result
-    (stored,) = _entries(folder / "traced")
-    stored.write_bytes(stored.read_bytes()[:100])
+    # damaged kept programs (the Jacobian's, the step's) are traced again, with one
+    # warning, to the same result
+    kept = _entries(folder / "traced")
+    assert len(kept) == 2
+    for stored in kept:
+        stored.write_bytes(stored.read_bytes()[:100])
     third, err = _python(WORK, env, tmp_path / "third.npz")
     assert third["fit_traces"] >= 1 and len(_warnings(err)) == 1, err
     c = np.load(tmp_path / "third.npz")
@@ -198,6 +201,61 @@ def test_an_unusable_folder_costs_one_warning(tmp_path, how):
     assert (tmp_path / "a.npy").exists()
 
 
+# Programs through diffhall.traced.call (kept whole, compiled), printing their results
+# and whether this process compiled them: a linear solve (LAPACK's kernels, which a
+# process that lowers nothing must still find) with fusions, and one that holds a host
+# callback (a custom call the store cannot hold).
+KEPT = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+from diffhall import cache, traced
+cache.enable()
+compiled = []
+compile_ = traced._compiled
+def counting(*args):
+    compiled.append(1)
+    return compile_(*args)
+traced._compiled = counting
+def solve(a, b):
+    q, r = jnp.linalg.qr(a)
+    x = jax.scipy.linalg.solve_triangular(r, q.T @ b)
+    return x, jnp.sort(jnp.cumsum(jnp.where(jnp.abs(b) > 0.3, b, 0.0)))
+def called_back(b):
+    return jax.pure_callback(lambda v: np.asarray(v) * 2.0, b, b) + 1.0
+a = jnp.arange(18.0, dtype=jnp.float32).reshape(6, 3) ** 1.5
+b = jnp.linspace(-3.0, 3.0, 6, dtype=jnp.float32)
+with traced.kept():
+    x, s = traced.call("test-solve", solve, a, b)
+    y = traced.call("test-callback", called_back, b)
+print(json.dumps(dict(x=np.asarray(x).tolist(), s=np.asarray(s).tolist(),
+                      y=np.asarray(y).tolist(), compiled=len(compiled))))
+"""
+
+
+def test_kept_programs_run_in_the_processes_that_load_them(tmp_path):
+    """A program diffhall.traced keeps is compiled once and runs, with the same
+    results, in the processes that load it: LAPACK's kernels found, and nothing missing
+    where the program it stored had been compiled after JAX's own cache held it; a
+    program with a host callback is not kept, and still runs."""
+    folder = tmp_path / "cache"
+    env = _env(tmp_path, DIFFHALL_CACHE_DIR=folder)
+    first, err = _python(KEPT, env)
+    assert first["compiled"] == 2 and not _warnings(err), err
+    kept = [entry.read_bytes() for entry in _entries(folder / "traced")]
+    assert len(kept) == 2 and sum(b"cannot be stored" in entry for entry in kept) == 1
+    second, err = _python(KEPT, env)
+    # the solve is loaded; the callback's program comes from JAX's cache
+    assert second == dict(first, compiled=0) and not _warnings(err), err
+    # kept programs removed, JAX's entries left: compiled again, not read from JAX's
+    # cache (what XLA serialises from a loaded program lacks its kernels)
+    for entry in _entries(folder / "traced"):
+        entry.unlink()
+    third, _ = _python(KEPT, env)
+    assert third == dict(first, compiled=2)
+    fourth, err = _python(KEPT, env)
+    assert fourth == dict(first, compiled=0) and not _warnings(err), err
+
+
 def test_two_processes_can_fill_one_folder_at_once(tmp_path):
     folder = tmp_path / "cache"
     env = _env(tmp_path, DIFFHALL_CACHE_DIR=folder)
@@ -229,11 +287,9 @@ def test_a_render_reporting_progress_is_the_same_image_from_storable_programs(sc
 
 
 def test_a_kept_traced_program_gives_the_same_image(scene, monkeypatch):
-    """The command line's render through a traced program kept on disk
+    """The command line's render through a compiled program kept on disk
     (diffhall/traced.py) is the image a plain render gives, and a process that has
-    forgotten it loads it from the file, without tracing it again."""
-    import jax
-
+    forgotten it loads it from the file, without tracing or compiling it again."""
     import diffhall as dh
     from diffhall import traced
 
@@ -242,15 +298,15 @@ def test_a_kept_traced_program_gives_the_same_image(scene, monkeypatch):
         kept = np.asarray(dh.render(scene))
     np.testing.assert_array_equal(kept, image)
 
-    def no_export(*args, **kwargs):
+    def not_again(*args, **kwargs):
         raise AssertionError("traced again")
 
     traced.forget()
-    monkeypatch.setattr(jax.export, "export", no_export)
+    monkeypatch.setattr(traced, "_compiled", not_again)
     with traced.kept():
         loaded = np.asarray(dh.render(scene))
     np.testing.assert_array_equal(loaded, image)
     # outside kept(), nothing goes through the store
     assert not traced.active()
-    monkeypatch.setattr(traced, "_store", no_export)
+    monkeypatch.setattr(traced, "_store", not_again)
     assert np.asarray(dh.render(scene.set("ambient.color", 0.2))).shape == image.shape
