@@ -141,7 +141,10 @@ def _png_bytes(img: np.ndarray, path: Path) -> bytes:
     # NaN would become an arbitrary byte; it is no radiance, so it is written black
     encoded = np.clip(srgb_encode(np.nan_to_num(img, nan=0.0)), 0.0, 1.0)
     pixels = np.round(encoded * 255.0).astype(np.uint8)
-    return iio.imwrite("<bytes>", pixels[:, :, 0] if C == 1 else pixels, extension=".png")
+    # the plugin named: imageio's search for one imports every image library it knows
+    # (some 30 ms, once per process)
+    return iio.imwrite("<bytes>", pixels[:, :, 0] if C == 1 else pixels, extension=".png",
+                       plugin="pillow")
 
 
 def _exr_channel_names(C: int) -> list[str]:

@@ -47,10 +47,17 @@ class SceneError(InputError):
 
 def _array(x: Any) -> Array:
     """A float leaf in JAX's default float dtype (float32, or float64 under x64)."""
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.result_type(float))
-    return x
+    if any(isinstance(leaf, jax.Array | jax.core.Tracer) for leaf in jax.tree.leaves(x)):
+        x = jnp.asarray(x)
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            x = x.astype(jnp.result_type(float))
+        return x
+    # values from Python or NumPy (a scene file's): converted on the host and put on
+    # the device as they are, where jnp.asarray would compile a program for each
+    # shape (some 10 ms each, in every process that loads a scene)
+    x = np.asarray(x)
+    dtype = x.dtype if np.issubdtype(x.dtype, np.floating) else jnp.result_type(float)
+    return jax.device_put(np.asarray(x, dtype=jax.dtypes.canonicalize_dtype(dtype)))
 
 
 class Camera(eqx.Module):
