@@ -23,20 +23,6 @@ if "PYTEST_XDIST_WORKER" not in os.environ:
 
 import diffhall as dh  # noqa: E402
 
-# The files that take longest (CPU seconds, most first), run first. xdist hands each
-# worker a file at a time (--dist loadfile, pyproject.toml); a long file handed out
-# last keeps one worker busy minutes after the other has finished.
-LONGEST_FIRST = ("test_notebooks.py", "test_derivatives.py", "test_loss_and_grad.py",
-                 "test_sharding.py", "test_meshes.py", "test_degenerate.py",
-                 "test_dispersion.py", "test_tiles.py", "test_cache.py",
-                 "test_skipped_nodes.py", "test_benchmarks.py", "test_camera_fit.py",
-                 "test_fitting.py", "test_io.py")
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: in-file order
-
 
 def pytest_unconfigure(config):
     if not hasattr(config, "workerinput") and not os.environ.get("DIFFHALL_TEST_CACHE_DIR"):
