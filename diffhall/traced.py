@@ -178,9 +178,9 @@ def _compiled(program: Callable, leaves: list) -> Any:
         return lowered.compile()
 
 
-def _kept(store: cache.FolderCache, key: str, compiled: Any) -> bool:
-    """Store ``compiled`` under ``key``, where a later process can run it; False
-    where that cannot be done (then :data:`_UNSTORABLE` is stored)."""
+def _kept(store: cache.FolderCache, key: str, compiled: Any) -> None:
+    """Store ``compiled`` under ``key`` where a later process can run it, else
+    :data:`_UNSTORABLE`."""
     from jax.experimental import serialize_executable
 
     targets = _custom_calls(compiled)
@@ -201,7 +201,6 @@ def _kept(store: cache.FolderCache, key: str, compiled: Any) -> bool:
             cache._warn_once(f"compiled program {key[:12]} cannot be stored "
                              f"({type(err).__name__}: {err})")
     store.put(key, data)
-    return data is not _UNSTORABLE
 
 
 def call(name: str, fn: Callable, *args: Any, static: tuple = (),

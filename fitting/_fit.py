@@ -227,7 +227,7 @@ def _stepped(solver, fn, y, args, leaves, where, good_y):
     static = (eqx.tree_pformat(solver, short_arrays=False),
               eqx.tree_pformat(fn, short_arrays=False), where)
     out = traced.call("fit-step", step, y, args, leaves, good_y, static=static,
-                      compiler_options=None)
+                      compiler_options=COMPILER_OPTIONS or None)
     result = jax.tree_util.tree_unflatten(
         jax.tree_util.tree_structure(optx.RESULTS.successful), [out[3]])
     return out[:3] + (result,) + out[4:]
