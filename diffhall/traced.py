@@ -188,7 +188,8 @@ def _kept(store: cache.FolderCache, key: str, compiled: Any) -> None:
     data = _UNSTORABLE
     if not targets - lapack:
         # (other kernels are registered by whatever lowers their operations, unknown
-        # here: a program that calls them is traced in each process)
+        # here: a program that calls them is traced and compiled in each process, by a
+        # plain jit, through JAX's cache where JAX can store it)
         try:
             payload, in_tree, out_tree = serialize_executable.serialize(compiled)
             # a pytree node whose static data does not survive pickling (a sentinel
@@ -225,7 +226,7 @@ def call(name: str, fn: Callable, *args: Any, static: tuple = (),
     if program is None:
         data = store.get(key)
         if data == _UNSTORABLE:
-            program = _flat(fn, treedef, compiler_options)  # from JAX's cache
+            program = _flat(fn, treedef, compiler_options)  # a plain jit's, as before
         elif data is not None:
             program = _loaded(data, key)
         if program is None:

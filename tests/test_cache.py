@@ -244,7 +244,7 @@ def test_kept_programs_run_in_the_processes_that_load_them(tmp_path):
     kept = [entry.read_bytes() for entry in _entries(folder / "traced")]
     assert len(kept) == 2 and sum(b"cannot be stored" in entry for entry in kept) == 1
     second, err = _python(KEPT, env)
-    # the solve is loaded; the callback's program comes from JAX's cache
+    # the solve is loaded; the callback's program is compiled by a plain jit
     assert second == dict(first, compiled=0) and not _warnings(err), err
     # kept programs removed, JAX's entries left: compiled again, not read from JAX's
     # cache (what XLA serialises from a loaded program lacks its kernels)
