@@ -15,12 +15,16 @@ slots i L .. (i + 1) L - 1. Node 0 stands for "no node" in the traversals.
 The traversals (:func:`nearest`, :func:`crossings`) run per ray as a
 ``lax.while_loop`` without a stack, mapped over the rays, and have no derivatives: the
 hit they find is intersected again, differentiably, by the caller
-(:mod:`diffhall.intersect`), as it is after the brute-force search.
+(:mod:`diffhall.intersect`), as it is after the brute-force search. On a CPU they run
+as kernels of the extension ``diffhall._search`` where it was built: the same
+traversals, step for step and with the same arithmetic, compiled (and run over the
+rays in parallel threads) instead of mapped.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 
 import jax
@@ -60,16 +64,18 @@ class Hierarchy:
     depth: int  # D: the leaves are 2^D nodes at depth D
     leaf_size: int  # L, slots per leaf
     digest: str  # identifies ``order`` (hash and equality, as jit's static keys)
+    native: bool = True  # searched by diffhall._search's kernels on a CPU, where built
 
     def __hash__(self) -> int:
-        return hash(self.digest)
+        return hash((self.digest, self.native))
 
     def __eq__(self, other) -> bool:
-        return isinstance(other, Hierarchy) and other.digest == self.digest
+        return (isinstance(other, Hierarchy) and other.digest == self.digest
+                and other.native == self.native)
 
     def __repr__(self) -> str:
         return (f"Hierarchy(primitives={int((self.order >= 0).sum())}, depth={self.depth}, "
-                f"leaf_size={self.leaf_size}, digest={self.digest})")
+                f"leaf_size={self.leaf_size}, digest={self.digest}, native={self.native})")
 
     @property
     def first_leaf(self) -> int:
@@ -231,14 +237,15 @@ def _meets(row: Array, o: Array, inv_d: Array, t_limit: Array) -> Array:
     return full & (far >= jnp.maximum(near, 0.0)) & (near <= t_limit)
 
 
-def nearest(h: Hierarchy, table: Array, width: int, leaf_test, o: Array, d: Array
-            ) -> tuple[Array, Array]:
+def nearest(h: Hierarchy, table: Array, width: int, leaf_test, o: Array, d: Array,
+            kernel: Kernel | None = None) -> tuple[Array, Array]:
     """Each ray's nearest hit among the hierarchy's primitives: (t, index) arrays (N,),
     inf and -1 where there is none; of equal distances, the smallest index.
 
     ``table``: :func:`node_table` with rows of ``width``. ``leaf_test(rows, ids, o,
     d)`` gives one ray's t over a leaf's slots, from their rows (L, width) and ids
-    (L,) (inf where a slot has no hit at t > 0). ``o``, ``d``: arrays (N, 3). No
+    (L,) (inf where a slot has no hit at t > 0). ``o``, ``d``: arrays (N, 3).
+    ``kernel``: the same test in diffhall._search, used where :func:`native` says. No
     derivatives.
 
     The traversal needs no stack: each step tests one node's box; where the ray meets
@@ -246,6 +253,8 @@ def nearest(h: Hierarchy, table: Array, width: int, leaf_test, o: Array, d: Arra
     the node's split (by the sign of the ray's direction along its axis) and notes
     in a trail (a bit per level) that the other child is still to be visited; else
     it goes to the deepest such child (:func:`_pending`)."""
+    if native(h, kernel):
+        return _native_nearest(h, kernel, table, o, d)
     first_leaf = h.first_leaf
 
     def one(o, d):
@@ -288,7 +297,8 @@ def _pending(node: Array, level: Array, trail: Array) -> tuple[Array, Array]:
 
 
 def crossings(h: Hierarchy, table: Array, width: int, leaf_crossings, o: Array, d: Array,
-              t_max: Array, n_groups: int, opaque: Array) -> Array:
+              t_max: Array, n_groups: int, opaque: Array, kernel: Kernel | None = None
+              ) -> Array:
     """How often each ray crosses each group's primitives strictly between 0 and
     t_max: floats (N, groups).
 
@@ -297,7 +307,10 @@ def crossings(h: Hierarchy, table: Array, width: int, leaf_crossings, o: Array, 
     slot of a leaf. ``opaque`` (groups,): groups whose every crossing makes the
     shadow factor 0. A ray stops once it has crossed opaque surfaces twice: the
     shadow factor and all its first derivatives in the factors are then 0, so the
-    counts it has are as good as all of them. No derivatives."""
+    counts it has are as good as all of them. ``kernel``: as for :func:`nearest`. No
+    derivatives."""
+    if native(h, kernel):
+        return _native_crossings(h, kernel, table, o, d, t_max, n_groups, opaque)
     first_leaf = h.first_leaf
     groups = jnp.arange(n_groups)
 
@@ -321,3 +334,67 @@ def crossings(h: Hierarchy, table: Array, width: int, leaf_crossings, o: Array, 
         return jax.lax.while_loop(lambda s: s[0] != 0, body, state)[1]
 
     return _in_chunks(one, o, d, t_max)
+
+
+@dataclasses.dataclass(frozen=True)
+class Kernel:
+    """Which of diffhall._search's leaf tests a hierarchy's primitives take."""
+
+    kind: int  # 0: spheres, rows (centre, radius); 2: triangles, rows (v0, e1, e2)
+    in_plane2: float  # a triangle's IN_PLANE squared (diffhall.intersect.triangle_root)
+
+
+KERNELS = {"nearest": "diffhall_bvh_nearest", "crossings": "diffhall_bvh_crossings"}
+"""The XLA custom-call targets of diffhall._search's kernels, by traversal."""
+
+
+@functools.cache
+def register_kernels() -> bool:
+    """Register diffhall._search's kernels with XLA for the CPU, once per process;
+    whether they are there (False where the extension was not built)."""
+    try:
+        from . import _search
+    except ImportError:
+        return False
+    for traversal, target in KERNELS.items():
+        jax.ffi.register_ffi_target(target, getattr(_search, traversal), platform="cpu")
+    return True
+
+
+def native(h: Hierarchy, kernel: Kernel | None) -> bool:
+    """Whether a search of ``h`` runs as diffhall._search's kernel: on a CPU (JAX's
+    default backend), where the extension was built, unless ``h.native`` is off (the
+    traversal in JAX, which runs everywhere, for a GPU and to compare the two)."""
+    return (kernel is not None and h.native and jax.default_backend() == "cpu"
+            and register_kernels())
+
+
+def _kernel_attributes(h: Hierarchy, kernel: Kernel) -> dict:
+    return dict(kind=np.int64(kernel.kind), leaf_size=np.int64(h.leaf_size),
+                first_leaf=np.int64(h.first_leaf), in_plane2=np.float64(kernel.in_plane2))
+
+
+def _native_inputs(*arrays: Array) -> list[Array]:
+    """Arrays of one dtype, without derivatives (the kernels have none)."""
+    dtype = jnp.result_type(*arrays)
+    return [jax.lax.stop_gradient(jnp.asarray(x, dtype)) for x in arrays]
+
+
+def _native_nearest(h: Hierarchy, kernel: Kernel, table: Array, o: Array, d: Array
+                    ) -> tuple[Array, Array]:
+    table, o, d = _native_inputs(table, o, d)
+    n = o.shape[0]
+    call = jax.ffi.ffi_call(KERNELS["nearest"],
+                            (jax.ShapeDtypeStruct((n,), o.dtype),
+                             jax.ShapeDtypeStruct((n,), jnp.int32)),
+                            vmap_method="sequential")
+    return tuple(call(table, o, d, **_kernel_attributes(h, kernel)))
+
+
+def _native_crossings(h: Hierarchy, kernel: Kernel, table: Array, o: Array, d: Array,
+                      t_max: Array, n_groups: int, opaque: Array) -> Array:
+    table, o, d, t_max, opaque = _native_inputs(table, o, d, t_max, opaque)
+    call = jax.ffi.ffi_call(KERNELS["crossings"],
+                            jax.ShapeDtypeStruct((o.shape[0], n_groups), o.dtype),
+                            vmap_method="sequential")
+    return call(table, o, d, t_max, opaque.reshape(n_groups), **_kernel_attributes(h, kernel))

@@ -55,6 +55,8 @@ class Primitives:
     corner_normals: tuple[Vec3, Vec3, Vec3]  # the shading normals at v0, v1, v2
     sphere_tree: Hierarchy | None = None  # static: the spheres' hierarchy, if searched so
     triangle_tree: Hierarchy | None = None  # static: the triangles' hierarchy, if so
+    tables: dict | None = None  # per searched kind, its node tables (:func:`with_tables`)
+    table_groups: tuple | None = None  # static: the groups the crossings tables hold
 
     @property
     def n_spheres(self) -> int:
@@ -74,8 +76,8 @@ class Primitives:
 
 jax.tree_util.register_dataclass(
     Primitives, data_fields=["center", "radius", "point", "normal", "u_axis", "corner",
-                             "edge1", "edge2", "corner_normals"],
-    meta_fields=["sphere_tree", "triangle_tree"])
+                             "edge1", "edge2", "corner_normals", "tables"],
+    meta_fields=["sphere_tree", "triangle_tree", "table_groups"])
 
 
 def make_primitives(center, radius, point, normal, u_axis=None, vertices=None,
@@ -352,8 +354,10 @@ def _triangle_leaf_crossings(rows: Array, o: Array, d: Array, t_max: Array) -> A
 
 
 _SEARCHED = (  # per kind searched through a hierarchy: its rows, width, leaf tests
-    (0, "sphere_tree", _sphere_rows, 4, _sphere_leaf_roots, _sphere_leaf_crossings),
-    (2, "triangle_tree", _triangle_rows, 9, _triangle_leaf_roots, _triangle_leaf_crossings),
+    (0, "sphere_tree", _sphere_rows, 4, _sphere_leaf_roots, _sphere_leaf_crossings,
+     bvh.Kernel(0, IN_PLANE**2)),
+    (2, "triangle_tree", _triangle_rows, 9, _triangle_leaf_roots, _triangle_leaf_crossings,
+     bvh.Kernel(2, IN_PLANE**2)),
 )
 
 
@@ -370,19 +374,46 @@ def _node_table(prims: Primitives, h: Hierarchy, rows_of, id_of: np.ndarray) -> 
     return bvh.node_table(h, lo, hi, bvh.in_slots(h, rows), ids)
 
 
+def searched(prims: Primitives) -> bool:
+    """Whether some kind of the primitives is searched through a hierarchy."""
+    return prims.sphere_tree is not None or prims.triangle_tree is not None
+
+
+def with_tables(prims: Primitives, group_of: np.ndarray) -> Primitives:
+    """The primitives with their searched kinds' node tables made once, for every
+    search of them that follows: the nearest hit's (ids: the objects) and the
+    crossings' (ids: the groups ``group_of`` (objects,), static). A render makes them
+    before its tiles, which otherwise would make them again at every node of every
+    tile's tree."""
+    group_of = np.asarray(group_of)
+    tables = {}
+    for kind, field, rows_of, *_ in _SEARCHED:
+        h = getattr(prims, field)
+        if h is None:
+            continue
+        offset = _first_object(prims, kind)
+        tables[kind] = (_node_table(prims, h, rows_of, np.arange(offset, offset + len(h.order))),
+                        _node_table(prims, h, rows_of, group_of[offset:]))
+    return dataclasses.replace(prims, tables=tables,
+                               table_groups=tuple(int(g) for g in group_of))
+
+
 def _searched_nearest(prims: Primitives, o: Vec3, d: Vec3) -> dict:
     """Per kind searched through its hierarchy (0 spheres, 2 triangles), each ray's
     nearest root and its object, (t, index) as :func:`nearest_hit` finds them by brute
     force (inf and -1 where none)."""
     out = {}
     o_rows, d_rows, shape = _rays(o, d)
-    for kind, field, rows_of, width, roots, _ in _SEARCHED:
+    for kind, field, rows_of, width, roots, _, kernel in _SEARCHED:
         h = getattr(prims, field)
         if h is None:
             continue
         offset = _first_object(prims, kind)
-        table = _node_table(prims, h, rows_of, np.arange(offset, offset + len(h.order)))
-        t, i = bvh.nearest(h, table, width, roots, o_rows, d_rows)
+        if prims.tables is not None:
+            table = prims.tables[kind][0]
+        else:
+            table = _node_table(prims, h, rows_of, np.arange(offset, offset + len(h.order)))
+        t, i = bvh.nearest(h, table, width, roots, o_rows, d_rows, kernel)
         out[kind] = t.reshape(shape), i.reshape(shape)
     return out
 
@@ -571,14 +602,17 @@ def crossings_by_group(prims: Primitives, o: Vec3, d: Vec3, t_max: Array,
     opaque = opaque.astype(counts.dtype)
     o_rows, d_rows, shape = _rays(o, d)
     t_rows = jnp.broadcast_to(t_max, shape).reshape(-1)
-    for kind, field, rows_of, width, _, leaf_crossings in _SEARCHED:
+    for kind, field, rows_of, width, _, leaf_crossings, kernel in _SEARCHED:
         h = getattr(prims, field)
         if h is None:
             continue
         offset = _first_object(prims, kind)
-        table = _node_table(prims, h, rows_of, group_of[offset:])
+        if prims.tables is not None and prims.table_groups == tuple(group_of.tolist()):
+            table = prims.tables[kind][1]
+        else:
+            table = _node_table(prims, h, rows_of, group_of[offset:])
         found = bvh.crossings(h, table, width, leaf_crossings, o_rows, d_rows, t_rows,
-                              n_groups, opaque)
+                              n_groups, opaque, kernel)
         counts = counts + found.T.reshape(n_groups, *shape)
     return counts
 

@@ -34,7 +34,7 @@ from jaxtyping import Array, Float
 from . import hall, textures
 from .dispersion import channel_indices
 from .fusion_barrier import fusion_barrier
-from .intersect import primitives
+from .intersect import Primitives, primitives, searched, with_tables
 from .scene import Scene
 from .shading import (
     Surface,
@@ -138,7 +138,8 @@ def trace(scene: Scene, o: Float[Array, "N 3"], d: Float[Array, "N 3"]) -> dict[
 
 
 def trace_node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = None,
-               probes: dict | None = None, reverse: bool = False
+               probes: dict | None = None, reverse: bool = False,
+               prims: Primitives | None = None
                ) -> tuple[list[tuple], tuple[dict, dict], list[tuple], Array]:
     """One node of the tree for every ray of record ``r``: its own colour terms
     (``OWN_TERMS``, weighted by its throughput), its children's records, its shadow
@@ -148,8 +149,9 @@ def trace_node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = 
     ``reverse``: the node is differentiated by the hand-written reverse pass
     (:mod:`diffhall.reverse_pass`), which runs faster with its own terms' cotangents
     stored; forward mode, where each of their tangents has one consumer, runs faster
-    without."""
-    prims = primitives(scene)
+    without. ``prims``: the scene's primitives, made once by the caller (else here)."""
+    if prims is None:
+        prims = primitives(scene)
     mats = object_materials(scene)
     s = surface_at(scene, prims, mats, r["o"], r["d"], (r["w"], r["spread"]), probes)
     # the throughput: the parent's "from surfaces" factor times the parent's throughput
@@ -252,13 +254,26 @@ class _Scan(NamedTuple):
     terms: tuple  # the colours accumulated so far: TERMS and "background", or the image
 
 
+def primitives_once(scene: Scene) -> Primitives | None:
+    """The scene's primitives, with their node tables (:func:`diffhall.intersect.
+    with_tables`), for a caller to make once and hand to every :func:`trace_rays` of
+    its tiles; None where nothing is searched through a hierarchy (each node makes its
+    primitives, as cheap there as handing them down)."""
+    prims = primitives(scene)
+    if not searched(prims):
+        return None
+    return with_tables(prims, object_materials(scene).material_of)
+
+
 def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True,
-               spread: Array | None = None) -> dict[str, tuple]:
+               spread: Array | None = None, prims: Primitives | None = None
+               ) -> dict[str, tuple]:
     """:func:`trace` on rays given as ``Vec3`` of shape (N,); each term is a colour,
     a tuple of C arrays (N,). With ``split=False`` only their sum, ``{"image": I}``
     (cheaper: one accumulator per channel instead of seven). ``spread``: each ray's
     cone angle (:func:`diffhall.camera.pixel_spread` for camera rays), which sets the
-    footprints that filter textures; None, a point sample.
+    footprints that filter textures; None, a point sample. ``prims``: the scene's
+    primitives, made once by the caller (:func:`primitives_once`), else at each node.
 
     The model's recursion I = local + k_sr F_sr I_sr T_near^dist_r + k_st F_st I_st
     T_far^dist_t is linear in I_sr and I_st, so it is evaluated top-down: every ray of
@@ -270,7 +285,7 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True,
     """
     o, d = broadcast_rays(o, d)
     if scene.dispersive:
-        return _trace_channels(scene, o, d, split, spread)
+        return _trace_channels(scene, o, d, split, spread, prims)
     shape, dtype, C = o.x.shape, o.x.dtype, scene.n_channels
     zero = jnp.zeros(shape, dtype)
     root = root_record(o, d, C, spread)
@@ -286,7 +301,8 @@ def trace_rays(scene: Scene, o: Vec3, d: Vec3, split: bool = True,
 
     # Rematerialised in reverse mode: the scan then keeps only each node's record, not
     # the hundreds of values its shading makes.
-    node = jax.checkpoint(lambda r, kind: trace_node(scene, r, kind)[:2], prevent_cse=False)
+    node = jax.checkpoint(lambda r, kind: trace_node(scene, r, kind, prims=prims)[:2],
+                          prevent_cse=False)
 
     def traced(carry: _Scan, xs) -> _Scan:
         own, (reflected, transmitted) = node(carry.record, xs["kind"])
@@ -325,8 +341,8 @@ def with_indices(scene: Scene, eta: Array) -> Scene:
     return dataclasses.replace(scene, materials=materials)
 
 
-def _trace_channels(scene: Scene, o: Vec3, d: Vec3, split: bool, spread: Array | None
-                    ) -> dict[str, tuple]:
+def _trace_channels(scene: Scene, o: Vec3, d: Vec3, split: bool, spread: Array | None,
+                    prims: Primitives | None = None) -> dict[str, tuple]:
     """:func:`trace_rays` of a dispersive scene: each channel c is the channel c of the
     tree traced with every material's index at c (:func:`diffhall.dispersion.
     channel_indices`), so its transmitted rays follow their own directions and H', R
@@ -336,7 +352,7 @@ def _trace_channels(scene: Scene, o: Vec3, d: Vec3, split: bool, spread: Array |
 
     def one_channel(c):
         eta = jax.lax.dynamic_index_in_dim(indices, c, axis=1, keepdims=False)
-        terms = trace_rays(with_indices(scene, eta), o, d, split, spread)
+        terms = trace_rays(with_indices(scene, eta), o, d, split, spread, prims)
         return {k: jax.lax.dynamic_index_in_dim(jnp.stack(v), c, keepdims=False)
                 for k, v in terms.items()}
 

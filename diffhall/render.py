@@ -19,7 +19,7 @@ from jaxtyping import Array, Float
 
 from . import compiler, fusion_barrier, sharding, traced
 from .camera import pixel_spread, primary_directions
-from .ray_tree import TERMS, trace_rays
+from .ray_tree import TERMS, primitives_once, trace_rays
 from .scene import Camera, Scene
 from .vec import Vec3
 
@@ -71,12 +71,13 @@ def _terms_flat(
         tile_size = tile_pixels(n_pixels, sharding.sharded_tile_size(n_pixels, tile_size, mesh))
     n_tiles = -(-n_pixels // tile_size)
     spp = scene.spp
+    prims = primitives_once(scene)
 
     @jax.checkpoint
     def one_tile(tile):
         d = primary_directions(camera, *_tile_points(camera, spp, tile, tile_size))
         terms = trace_rays(scene, Vec3.of(camera.eye), d, split=split,
-                           spread=pixel_spread(camera, spp))
+                           spread=pixel_spread(camera, spp), prims=prims)
         # each channel (spp * tile,) -> (tile,): the samples' mean over a leading axis
         return {k: jnp.stack([c.reshape(spp, tile_size).mean(axis=0) for c in v], axis=-1)
                 for k, v in terms.items()}

@@ -139,6 +139,14 @@ def _initialize_lapack() -> None:
     linalg.initialize_lapack()
 
 
+def _register_searches() -> None:
+    """Register diffhall._search's kernels, which a stored render calls by name."""
+    from . import bvh
+
+    if not bvh.register_kernels():
+        raise RuntimeError("the program calls diffhall._search, which is not built here")
+
+
 def _custom_calls(compiled: Any) -> set[str]:
     """The custom-call targets (kernels outside XLA) the compiled program calls."""
     return set(re.findall(r'custom_call_target="([^"]+)"', compiled.as_text()))
@@ -150,9 +158,11 @@ def _loaded(data: bytes, key: str) -> Callable | None:
     from jax.experimental import serialize_executable
 
     try:
-        payload, in_tree, out_tree, lapack = pickle.loads(data)
+        payload, in_tree, out_tree, lapack, *searches = pickle.loads(data)
         if lapack:
             _initialize_lapack()
+        if searches and searches[0]:
+            _register_searches()
         return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
     except Exception as err:  # noqa: BLE001 - any damage is a miss, compiled again
         cache._warn_once(f"stored program {key[:12]} cannot be loaded "
@@ -183,10 +193,13 @@ def _kept(store: cache.FolderCache, key: str, compiled: Any) -> None:
     :data:`_UNSTORABLE`."""
     from jax.experimental import serialize_executable
 
+    from . import bvh
+
     targets = _custom_calls(compiled)
     lapack = {t for t in targets if t.startswith("lapack_")}
+    searches = targets & set(bvh.KERNELS.values())
     data = _UNSTORABLE
-    if not targets - lapack:
+    if not targets - lapack - searches:
         # (other kernels are registered by whatever lowers their operations, unknown
         # here: a program that calls them is traced and compiled in each process, by a
         # plain jit, through JAX's cache where JAX can store it)
@@ -197,7 +210,7 @@ def _kept(store: cache.FolderCache, key: str, compiled: Any) -> None:
             if pickle.loads(pickle.dumps(out_tree)) != out_tree:
                 raise TypeError(f"its output's structure does not survive pickling: "
                                 f"{out_tree}")
-            data = pickle.dumps((payload, in_tree, out_tree, bool(lapack)))
+            data = pickle.dumps((payload, in_tree, out_tree, bool(lapack), bool(searches)))
         except Exception as err:  # noqa: BLE001 - not kept: traced in each process
             cache._warn_once(f"compiled program {key[:12]} cannot be stored "
                              f"({type(err).__name__}: {err})")

@@ -59,6 +59,40 @@ def random_scene(seed: int = 0, size: int = 16, n_spheres: int = 60, depth: int 
         ambient=0.1, background=[0.1, 0.1, 0.15], depth=depth)
 
 
+def in_jax(scene: dh.Scene) -> dh.Scene:
+    """The scene searched by the traversals in JAX, not by diffhall._search's kernels."""
+    def off(group):
+        h = group.hierarchy
+        return group if h is None else dataclasses.replace(
+            group, hierarchy=dataclasses.replace(h, native=False))
+
+    return scene.replace(spheres=off(scene.spheres), triangles=off(scene.triangles))
+
+
+def _edge_distance(o: np.ndarray, d: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Per ray (o, d: (N, 3)), the least distance between its line and an edge of the
+    triangles ``v`` (T, 3, 3)."""
+    a = v[None, :, :, :]
+    e = np.roll(v, -1, axis=1)[None] - a  # (1, T, 3, 3): the edges from each corner
+    o, d = o[:, None, None, :], d[:, None, None, :]
+    # the closest points of the line o + s d and the segment a + u e
+    w = o - a
+    dd, de, ee = (d * d).sum(-1), (d * e).sum(-1), (e * e).sum(-1)
+    dw, ew = (d * w).sum(-1), (e * w).sum(-1)
+    denom = np.maximum(dd * ee - de * de, 1e-30)
+    u = np.clip((dd * ew - de * dw) / denom, 0.0, 1.0)
+    s = (de * u - dw) / dd
+    gap = o + s[..., None] * d - (a + u[..., None] * e)
+    return np.linalg.norm(gap, axis=-1).min(axis=(1, 2))
+
+
+@pytest.fixture(scope="module", params=["kernels", "jax"])
+def search(request):
+    """Which search the hierarchies take: diffhall._search's kernels (a CPU's) or the
+    traversals in JAX (everywhere else)."""
+    return request.param
+
+
 def brute_force(scene: dh.Scene) -> dh.Scene:
     """The scene without its hierarchies: every ray tested against every primitive."""
     return scene.replace(
@@ -129,10 +163,11 @@ def _rays(scene: dh.Scene, rng) -> tuple[Vec3, Vec3]:
     return Vec3.of(jnp.asarray(o, jnp.float32)), Vec3.of(jnp.asarray(d, jnp.float32))
 
 
-def test_nearest_hits_and_shadow_crossings_equal_brute_force(scene):
+def test_nearest_hits_and_shadow_crossings_equal_brute_force(scene, search):
     rng = np.random.default_rng(2)
     o, d = _rays(scene, rng)
-    searched, brute = intersect.primitives(scene), intersect.primitives(brute_force(scene))
+    searched = intersect.primitives(scene if search == "kernels" else in_jax(scene))
+    brute = intersect.primitives(brute_force(scene))
     mats = shading.object_materials(scene)
     M = len(scene.materials.names)
 
@@ -174,7 +209,12 @@ def test_nearest_hits_and_shadow_crossings_equal_brute_force(scene):
     np.testing.assert_allclose(t[keep], t_b[keep], rtol=1e-4, atol=1e-6)
     counts, counts_b = np.asarray(counts), np.asarray(counts_b)
     np.testing.assert_array_equal(counts[:, 300:], counts_b[:, 300:])
-    assert (counts[:, :300] != counts_b[:, :300]).any(axis=0).mean() < 0.1
+    crossed_otherwise = np.flatnonzero((counts != counts_b).any(axis=0))
+    if search == "jax":
+        assert len(crossed_otherwise) < 30
+    # only rays through an edge (or a corner) cross otherwise: whether they cross its
+    # two triangles, one or none is rounding, each program's its own
+    assert (_edge_distance(o64[crossed_otherwise], d64[crossed_otherwise], v) < 1e-4).all()
     assert np.asarray(counts_b).max() >= 4  # rays cross a material's surfaces many times
 
 
@@ -238,3 +278,75 @@ def test_moved_primitives_are_still_found_without_compiling_again(scene, render)
     image_b = render(brute_force(moved))
     np.testing.assert_allclose(image, image_b, rtol=1e-5, atol=1e-6)
     assert np.abs(np.asarray(image) - np.asarray(render(scene))).max() > 0.1
+
+
+def test_the_kernels_find_the_hits_and_images_the_traversals_in_jax_find(scene, render):
+    """On a CPU the searches run as diffhall._search's kernels: the same traversals,
+    with the same arithmetic, so the same nearest hits to the bit; shadow rays cross
+    otherwise only through edges (XLA rounds its own test of them otherwise in its
+    loop), and the images are the same."""
+    assert bvh.register_kernels()  # built by the install (setup.py)
+    rng = np.random.default_rng(5)
+    o, d = _rays(scene, rng)
+    mats = shading.object_materials(scene)
+    M = len(scene.materials.names)
+    opaque = jnp.asarray([name in ("matte", "plastic") for name in scene.materials.names])
+
+    @jax.jit
+    def find(prims, o, d):
+        h = intersect.nearest_hit(prims, o, d)
+        t_max = jnp.where(jnp.arange(o.x.shape[0]) % 2 == 0, jnp.inf, 2.5)
+        counts = intersect.crossings_by_group(prims, o, d, t_max, mats.material_of, M, opaque)
+        return h.index, h.t, counts
+
+    kernels, in_jax_ = intersect.primitives(scene), intersect.primitives(in_jax(scene))
+    assert "diffhall_bvh_nearest" in find.lower(kernels, o, d).as_text()
+    assert "diffhall_bvh" not in find.lower(in_jax_, o, d).as_text()
+    index, t, counts = map(np.asarray, find(kernels, o, d))
+    index_j, t_j, counts_j = map(np.asarray, find(in_jax_, o, d))
+    assert (index >= len(scene.spheres.material) + 1).sum() > 100  # triangles hit
+    np.testing.assert_array_equal(index, index_j)
+    np.testing.assert_array_equal(t, t_j)
+    dark, dark_j = (np.asarray(opaque, float) @ c for c in (counts, counts_j))
+    # a ray stops after its second opaque crossing, in either at the same one
+    np.testing.assert_array_equal(dark >= 2, dark_j >= 2)
+    otherwise = np.flatnonzero((counts != counts_j).any(axis=0))
+    v = np.asarray(scene.triangles.placed_vertices(), np.float64)
+    o64, d64 = np.asarray(o.array(), np.float64), np.asarray(d.array(), np.float64)
+    assert (otherwise < 300).all()
+    assert (_edge_distance(o64[otherwise], d64[otherwise], v) < 1e-4).all()
+    image, image_j = render(scene), render(in_jax(scene))
+    assert float(jnp.std(image)) > 0.05
+    np.testing.assert_allclose(image, image_j, rtol=1e-6, atol=1e-7)
+
+
+def test_the_kernels_run_under_vmap_and_in_float64(scene):
+    h = scene.spheres.hierarchy
+    kernel = intersect._SEARCHED[0][-1]
+    prims = intersect.primitives(scene)
+    rng = np.random.default_rng(6)
+    o = rng.uniform(-4.0, 4.0, (3, 200, 3))
+    # aimed near the spheres' centres: most rays hit one
+    centres = np.asarray(scene.spheres.center)[rng.integers(0, h.order.max() + 1, (3, 200))]
+    d = centres + rng.normal(0.0, 0.2, (3, 200, 3)) - o
+    o, d = (jnp.asarray(x, jnp.float32) for x in (o, d / np.linalg.norm(d, axis=-1,
+                                                                      keepdims=True)))
+    table = intersect._node_table(prims, h, intersect._sphere_rows, np.arange(len(h.order)))
+
+    def nearest(h, table, o, d):
+        return bvh.nearest(h, table, 4, intersect._sphere_leaf_roots, o, d, kernel)
+
+    t, i = jax.jit(jax.vmap(lambda o, d: nearest(h, table, o, d)))(o, d)
+    t_j, i_j = jax.jit(jax.vmap(lambda o, d: nearest(dataclasses.replace(h, native=False),
+                                                     table, o, d)))(o, d)
+    assert (np.asarray(i) >= 0).mean() > 0.5
+    np.testing.assert_array_equal(i, i_j)
+    np.testing.assert_array_equal(t, t_j)
+    with jax.enable_x64(True):
+        o64, d64, table64 = (jnp.asarray(np.asarray(x), jnp.float64) for x in (o[0], d[0], table))
+        t64, i64 = jax.jit(lambda o, d: nearest(h, table64, o, d))(o64, d64)
+        t64_j, i64_j = jax.jit(lambda o, d: nearest(dataclasses.replace(h, native=False),
+                                                    table64, o, d))(o64, d64)
+        assert t64.dtype == jnp.float64
+        np.testing.assert_array_equal(i64, i64_j)
+        np.testing.assert_array_equal(t64, t64_j)

@@ -222,27 +222,45 @@ def solve(a, b):
     return x, jnp.sort(jnp.cumsum(jnp.where(jnp.abs(b) > 0.3, b, 0.0)))
 def called_back(b):
     return jax.pure_callback(lambda v: np.asarray(v) * 2.0, b, b) + 1.0
+from diffhall import bvh, intersect
+rng = np.random.default_rng(0)
+centres = jnp.asarray(rng.uniform(-1.0, 1.0, (40, 3)), jnp.float32)
+radii = jnp.asarray(rng.uniform(0.05, 0.2, 40), jnp.float32)
+tree = bvh.build(np.asarray(centres))
+def search(c, r, o, d):
+    rows = jnp.concatenate([c, r[:, None]], axis=1)
+    table = bvh.node_table(tree, c - r[:, None], c + r[:, None], bvh.in_slots(tree, rows),
+                           tree.order)
+    return bvh.nearest(tree, table, 4, intersect._sphere_leaf_roots, o, d,
+                       intersect._SEARCHED[0][-1])
+o = jnp.tile(jnp.asarray([[0.0, 0.0, 4.0]], jnp.float32), (64, 1))
+d = centres[jnp.arange(64) % 40] - o
+d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
 a = jnp.arange(18.0, dtype=jnp.float32).reshape(6, 3) ** 1.5
 b = jnp.linspace(-3.0, 3.0, 6, dtype=jnp.float32)
 with traced.kept():
     x, s = traced.call("test-solve", solve, a, b)
     y = traced.call("test-callback", called_back, b)
+    t, i = traced.call("test-search", search, centres, radii, o, d, static=(tree.digest,))
 print(json.dumps(dict(x=np.asarray(x).tolist(), s=np.asarray(s).tolist(),
-                      y=np.asarray(y).tolist(), compiled=len(compiled))))
+                      y=np.asarray(y).tolist(), t=np.asarray(t).tolist(),
+                      i=np.asarray(i).tolist(), compiled=len(compiled))))
 """
 
 
 def test_kept_programs_run_in_the_processes_that_load_them(tmp_path):
     """A program diffhall.traced keeps is compiled once and runs, with the same
-    results, in the processes that load it: LAPACK's kernels found, and nothing missing
-    where the program it stored had been compiled after JAX's own cache held it; a
-    program with a host callback is not kept, and still runs."""
+    results, in the processes that load it: LAPACK's kernels and diffhall._search's
+    found, and nothing missing where the program it stored had been compiled after
+    JAX's own cache held it; a program with a host callback is not kept, and still
+    runs."""
     folder = tmp_path / "cache"
     env = _env(tmp_path, DIFFHALL_CACHE_DIR=folder)
     first, err = _python(KEPT, env)
-    assert first["compiled"] == 2 and not _warnings(err), err
+    assert first["compiled"] == 3 and not _warnings(err), err
+    assert min(first["i"]) >= 0  # every ray hits a sphere
     kept = [entry.read_bytes() for entry in _entries(folder / "traced")]
-    assert len(kept) == 2 and sum(b"cannot be stored" in entry for entry in kept) == 1
+    assert len(kept) == 3 and sum(b"cannot be stored" in entry for entry in kept) == 1
     second, err = _python(KEPT, env)
     # the solve is loaded; the callback's program is compiled by a plain jit
     assert second == dict(first, compiled=0) and not _warnings(err), err
@@ -251,7 +269,7 @@ def test_kept_programs_run_in_the_processes_that_load_them(tmp_path):
     for entry in _entries(folder / "traced"):
         entry.unlink()
     third, _ = _python(KEPT, env)
-    assert third == dict(first, compiled=2)
+    assert third == dict(first, compiled=3)
     fourth, err = _python(KEPT, env)
     assert fourth == dict(first, compiled=0) and not _warnings(err), err
 
