@@ -9,6 +9,13 @@ of the compiled render, as the renderer chooses (``searched``: whether a kind we
 through its bounding volume hierarchy, diffhall/bvh.py) and, where the other way is
 not hopeless, the other way (``other``: the hierarchy built, or left out). Prints
 one JSON object.
+
+Throughput counts ray queries as ``python -m benchmarks`` does (benchmarks/run.py):
+pixels x tree segments (2^(depth + 1) - 1) x (1 + lights) for diffhall, at most
+pixels x 7 for Mitsuba 3's path tracer at max_depth 4. At 256², ``vs_mitsuba`` is
+diffhall's throughput over Mitsuba 3's on the same scene, from Mitsuba's forward
+times in :data:`MITSUBA_256_S`: Mitsuba cannot run on a machine without libLLVM 16
+or newer (benchmarks/mitsuba_peer.py), so they are not measured in the same run.
 """
 
 from __future__ import annotations
@@ -22,6 +29,12 @@ import time
 import numpy as np
 
 SPHERE_COUNTS = (1, 64, 256, 1024, 2048)
+MITSUBA_256_S = {"256 spheres": 0.077, "1024 spheres": 0.262,
+                 "torus knot (100,000 triangles), plastic": 0.026}
+"""Mitsuba 3's forward times (llvm_ad_rgb, path, max_depth 4, spp 1) of these scenes
+at 256², measured on a 2-core AMD EPYC (AVX-512) like the one the table in
+docs/performance.md comes from."""
+MITSUBA_QUERIES_PER_PIXEL = 7  # 4 path segments and 3 emitter rays, an upper bound
 MESHES = (("icosphere 4 (5,120 triangles), glass", "icosphere", "glass"),
           ("torus knot (100,000 triangles), plastic", "torus_knot", "plastic"))
 
@@ -136,6 +149,11 @@ def main(argv: list[str] | None = None) -> None:
     for key, make, both in scenes:
         scene = make()
         row = dict(searched=searched(scene), **time_scene(scene, a.repeats))
+        queries = a.size * a.size * (2 ** (scene.depth + 1) - 1) * (1 + scene.lights.color.shape[0])
+        row["mrays_per_s"] = round(queries / row["forward_s"] / 1e6, 2)
+        if a.size == 256 and key in MITSUBA_256_S:
+            mitsuba = a.size * a.size * MITSUBA_QUERIES_PER_PIXEL / MITSUBA_256_S[key] / 1e6
+            row["vs_mitsuba"] = round(row["mrays_per_s"] / mitsuba, 2)
         if both:
             row["other"] = time_scene(other_way(scene), a.repeats)
         out["scenes"][key] = row

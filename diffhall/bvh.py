@@ -38,13 +38,21 @@ tests whether or not it is at a leaf, so one primitive a leaf is the fastest (th
 teapot's camera rays at 128² are searched 2.1× faster than with four)."""
 
 MIN_SPHERES = 1024
-"""A scene with at least this many spheres searches them through a hierarchy; fewer
-are tested by brute force, every ray against every sphere, which XLA vectorises so
-well that it renders as fast at about this many on a CPU (benchmarks/objects.py
-measures both ways)."""
+"""A scene with at least this many spheres searches them through a hierarchy by the
+traversal in JAX; fewer are tested by brute force, every ray against every sphere,
+which XLA vectorises so well that it renders as fast at about this many on a CPU
+(benchmarks/objects.py measures both ways)."""
 
 MIN_TRIANGLES = 1024
 """The same for triangles (5,120 render 3.8× faster searched)."""
+
+KERNEL_MIN_SPHERES = 64
+"""The same where diffhall._search's kernels search (:func:`kernels_search`): 64
+spheres render about as fast either way at 256² (0.28 s searched, 0.30 s not), 256
+2.4× faster searched."""
+
+KERNEL_MIN_TRIANGLES = 16
+"""The same for triangles: 20 render as fast either way, 80 2.1× faster searched."""
 
 _EMPTY = 1e30
 """An empty node's box runs from +_EMPTY to -_EMPTY (lo > hi: never entered)."""
@@ -361,12 +369,26 @@ def register_kernels() -> bool:
     return True
 
 
+def kernels_search() -> bool:
+    """Whether searches run as diffhall._search's kernels here: JAX's default backend
+    is a CPU and the extension was built."""
+    return jax.default_backend() == "cpu" and register_kernels()
+
+
+def min_primitives(kind: str) -> int:
+    """From how many primitives of a kind ("spheres" or "triangles") a scene searches
+    them through a hierarchy: fewer where the kernels search (:func:`kernels_search`),
+    never more than :data:`MIN_SPHERES` or :data:`MIN_TRIANGLES` say."""
+    jax_min, kernel_min = {"spheres": (MIN_SPHERES, KERNEL_MIN_SPHERES),
+                           "triangles": (MIN_TRIANGLES, KERNEL_MIN_TRIANGLES)}[kind]
+    return min(jax_min, kernel_min) if kernels_search() else jax_min
+
+
 def native(h: Hierarchy, kernel: Kernel | None) -> bool:
     """Whether a search of ``h`` runs as diffhall._search's kernel: on a CPU (JAX's
     default backend), where the extension was built, unless ``h.native`` is off (the
     traversal in JAX, which runs everywhere, for a GPU and to compare the two)."""
-    return (kernel is not None and h.native and jax.default_backend() == "cpu"
-            and register_kernels())
+    return kernel is not None and h.native and kernels_search()
 
 
 def _kernel_attributes(h: Hierarchy, kernel: Kernel) -> dict:

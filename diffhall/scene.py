@@ -867,7 +867,7 @@ def make_scene(
             radius=_array(np.asarray(sph_r, dtype=float).reshape(-1)),
             material=tuple(sph_m),
             hierarchy=(bvh.build(np.asarray(sph_c, dtype=float).reshape(-1, 3))
-                       if len(sph_m) >= bvh.MIN_SPHERES else None),
+                       if len(sph_m) >= bvh.min_primitives("spheres") else None),
         ),
         planes=Planes(
             point=_array(np.asarray(pl_p, dtype=float).reshape(-1, 3)),
@@ -898,7 +898,7 @@ def make_scene(
 def _with_hierarchy(triangles: Triangles) -> Triangles:
     """The triangles with their hierarchy, built from where they are placed, where
     there are enough of them to be searched so."""
-    if len(triangles.material) < bvh.MIN_TRIANGLES:
+    if len(triangles.material) < bvh.min_primitives("triangles"):
         return triangles
     centres = np.asarray(triangles.placed_vertices(), dtype=float).mean(axis=1)
     return dataclasses.replace(triangles, hierarchy=bvh.build(centres))
