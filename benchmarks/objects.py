@@ -6,9 +6,10 @@ data/meshes/torus_knot.obj) on it, rendered at SIZE², depth 3, spp 1, two light
 For each scene: ``compile_s``, tracing, lowering and XLA compilation of the render
 (``jax.jit(...).lower(...).compile()``), and ``forward_s``, the median wall-clock time
 of the compiled render, as the renderer chooses (``searched``: whether a kind went
-through its bounding volume hierarchy, diffhall/bvh.py) and, where the other way is
-not hopeless, the other way (``other``: the hierarchy built, or left out). Prints
-one JSON object.
+through its bounding volume hierarchy, diffhall/bvh.py), where the other way is not
+hopeless the other way (``other``: the hierarchy built, or left out), and where a
+kind is searched, searched by the traversals in JAX instead of diffhall._search's
+kernels (``in_jax``). Prints one JSON object.
 
 Throughput counts ray queries as ``python -m benchmarks`` does (benchmarks/run.py):
 pixels x tree segments (2^(depth + 1) - 1) x (1 + lights) for diffhall, at most
@@ -86,6 +87,19 @@ def other_way(scene):
         triangles=flip(tri, lambda: np.asarray(tri.placed_vertices()).mean(axis=1)))
 
 
+def in_jax(scene):
+    """The scene searched by the traversals in JAX instead of diffhall._search's
+    kernels (where a kind has a hierarchy)."""
+    import dataclasses
+
+    def off(group):
+        h = None if group is None else group.hierarchy
+        return group if h is None else dataclasses.replace(
+            group, hierarchy=dataclasses.replace(h, native=False))
+
+    return scene.replace(spheres=off(scene.spheres), triangles=off(scene.triangles))
+
+
 def searched(scene) -> dict:
     """Which kinds go through a hierarchy."""
     tri = scene.triangles
@@ -156,6 +170,8 @@ def main(argv: list[str] | None = None) -> None:
             row["vs_mitsuba"] = round(row["mrays_per_s"] / mitsuba, 2)
         if both:
             row["other"] = time_scene(other_way(scene), a.repeats)
+        if any(searched(scene).values()):
+            row["in_jax"] = time_scene(in_jax(scene), a.repeats)
         out["scenes"][key] = row
         print(f"{key}: {row}", flush=True)
     print(json.dumps(out))

@@ -51,8 +51,8 @@ def many_spheres(count: int = COUNT, seed: int = 0) -> dh.Scene:
 
 def main() -> None:
     header = ("# 1,000 small spheres (plastic, glass, matte, mirror) on a checker floor under\n"
-              "# two lights, written by scripts/make_many_spheres.py. Every ray tests every\n"
-              "# sphere (no acceleration structure yet): slow at full size on a CPU.\n")
+              "# two lights, written by scripts/make_many_spheres.py. Rays search the\n"
+              "# spheres through a bounding volume hierarchy (docs/performance.md).\n")
     OUT.write_text(header + dh.dumps_scene(many_spheres()))
     print(f"wrote {OUT}")
 

@@ -175,6 +175,7 @@ def test_sharded_render_equals_single_device_render():
         assert shapes[0] == shapes[1]
         assert out[f"image_devices/{key}"] == int(key.split("/")[1])
         assert out[f"image_diff/{key}"] <= tolerance, key
+    assert out["searched"] and out["searched_diff"] <= tolerance
     assert out["terms_keys_equal"]
     assert out["terms_diff"] <= tolerance
     assert out["grad_finite"]

@@ -14,7 +14,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from _scenes import two_view_scene  # noqa: E402
+from _scenes import searched_scene, two_view_scene  # noqa: E402
 
 import diffhall as dh  # noqa: E402
 from diffhall import sharding  # noqa: E402
@@ -38,6 +38,12 @@ def main() -> None:
         out[f"image_devices/{key}"] = len(image.sharding.device_set)
         out[f"image_diff/{key}"] = max_abs_diff(image, single)
         out["scale"] = max(out["scale"], float(np.abs(np.asarray(single)).max()))
+
+    # a mesh searched through its hierarchy, in each device's program
+    searched = searched_scene()
+    out["searched"] = searched.triangles.hierarchy is not None
+    out["searched_diff"] = max_abs_diff(dh.render(searched, "front", mesh=sharding.make_mesh(4)),
+                                        dh.render(searched, "front"))
 
     mesh = sharding.make_mesh()
     terms = dh.render_terms(scene, "side", mesh=mesh)
