@@ -9,6 +9,7 @@
 #include <Python.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -89,25 +90,23 @@ bool Fused() {
 #endif
 }
 
-// rays [0, n) split into contiguous runs, one thread each
+// rays [0, n) in chunks that the calling thread and up to one more thread per core
+// take in turn (rays that miss everything are cheap, so even runs would not be)
 template <typename F>
 void ForRays(int64_t n, F&& one) {
-  constexpr int64_t kPerThread = 2048;
+  constexpr int64_t kChunk = 256;
+  const int64_t chunks = (n + kChunk - 1) / kChunk;
   const int64_t hardware = std::max(1u, std::thread::hardware_concurrency());
-  const int64_t threads = std::min(hardware, (n + kPerThread - 1) / kPerThread);
-  if (threads <= 1) {
-    for (int64_t r = 0; r < n; ++r) one(r);
-    return;
-  }
-  std::vector<std::thread> pool;
-  const int64_t run = (n + threads - 1) / threads;
-  for (int64_t k = 0; k < threads; ++k) {
-    const int64_t begin = k * run, end = std::min(n, begin + run);
-    pool.emplace_back([begin, end, &one] {
-      for (int64_t r = begin; r < end; ++r) one(r);
-    });
-  }
-  for (auto& thread : pool) thread.join();
+  const int64_t threads = std::min(hardware, chunks / 8 + 1);
+  std::atomic<int64_t> next{0};
+  auto work = [&] {
+    for (int64_t c = next++; c < chunks; c = next++)
+      for (int64_t r = c * kChunk, end = std::min(n, r + kChunk); r < end; ++r) one(r);
+  };
+  std::vector<std::thread> helpers;
+  for (int64_t k = 1; k < threads; ++k) helpers.emplace_back(work);
+  work();
+  for (auto& thread : helpers) thread.join();
 }
 
 ffi::Error CheckTree(const ffi::AnyBuffer& table, int64_t kind, int64_t leaf_size,

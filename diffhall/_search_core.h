@@ -189,7 +189,8 @@ inline void CrossingsOne(const Tree& tree, const T* table, const T* o, const T* 
         if (group < 0) continue;
         const T crossed =
             Crossings(tree.kind, row + kBox + j * tree.width, o, d, t_max, in_plane2);
-        if (group < groups) counts[group] += crossed;
+        if (group >= groups) continue;
+        counts[group] += crossed;
         dark += crossed * opaque[group];
       }
       if (dark >= 2) break;
