@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 
 import jax
 import jax.numpy as jnp
@@ -56,7 +57,7 @@ class Primitives:
     sphere_tree: Hierarchy | None = None  # static: the spheres' hierarchy, if searched so
     triangle_tree: Hierarchy | None = None  # static: the triangles' hierarchy, if so
     tables: dict | None = None  # per searched kind, its node tables (:func:`with_tables`)
-    table_groups: tuple | None = None  # static: the groups the crossings tables hold
+    table_groups: str | None = None  # static: a digest of the crossings tables' groups
 
     @property
     def n_spheres(self) -> int:
@@ -394,8 +395,12 @@ def with_tables(prims: Primitives, group_of: np.ndarray) -> Primitives:
         offset = _first_object(prims, kind)
         tables[kind] = (_node_table(prims, h, rows_of, np.arange(offset, offset + len(h.order))),
                         _node_table(prims, h, rows_of, group_of[offset:]))
-    return dataclasses.replace(prims, tables=tables,
-                               table_groups=tuple(int(g) for g in group_of))
+    return dataclasses.replace(prims, tables=tables, table_groups=_digest(group_of))
+
+
+def _digest(group_of: np.ndarray) -> str:
+    """Identifies the groups of the objects (static: compared at tracing only)."""
+    return hashlib.sha256(np.asarray(group_of, np.int64).tobytes()).hexdigest()
 
 
 def _searched_nearest(prims: Primitives, o: Vec3, d: Vec3) -> dict:
@@ -607,7 +612,7 @@ def crossings_by_group(prims: Primitives, o: Vec3, d: Vec3, t_max: Array,
         if h is None:
             continue
         offset = _first_object(prims, kind)
-        if prims.tables is not None and prims.table_groups == tuple(group_of.tolist()):
+        if prims.tables is not None and prims.table_groups == _digest(group_of):
             table = prims.tables[kind][1]
         else:
             table = _node_table(prims, h, rows_of, group_of[offset:])
