@@ -23,6 +23,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from . import compiler
 from .camera import pixel_spread, primary_directions
+from .ray_tree import primitives_once
 from .render import DEFAULT_TILE_SIZE, _tile_points, tile_pixels
 from .reverse_pass import trace_image_vjp
 from .scene import Scene, SceneError, leaf_indices, moves_rays
@@ -66,6 +67,8 @@ def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Calla
     def build(p):
         return p if wrt is _whole_scene else eqx.tree_at(wrt, scene, p)
 
+    # the searches' node tables, made once for every tile (none where nothing is searched)
+    searched = primitives_once(scene)
     flat_target = target.reshape(n_pixels, -1)
     # the last tile's padding pixels wrap around (as in render) and are weighted 0
     flat_target = jnp.resize(flat_target, (n_tiles * tile_size, flat_target.shape[1]))
@@ -80,7 +83,7 @@ def _loss_and_grad(scene: Scene, target: Array, pixel_loss: Callable, wrt: Calla
             return o, d, jnp.broadcast_to(pixel_spread(c, spp), d.x.shape)
 
         (o, d, spread), rays_pullback = jax.vjp(rays, part)
-        image, trace_pullback = trace_image_vjp(build, part, o, d, geometry, spread)
+        image, trace_pullback = trace_image_vjp(build, part, o, d, geometry, spread, searched)
         pixel = tile * tile_size + jnp.arange(tile_size)
         weight = jnp.where(pixel < n_pixels, 1.0 / n_pixels, 0.0).astype(target.dtype)
         tile_target = jax.lax.dynamic_slice_in_dim(flat_target, tile * tile_size, tile_size)

@@ -34,6 +34,7 @@ at every step.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -41,7 +42,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from . import ray_tree
-from .intersect import FEW_OBJECTS
+from .intersect import FEW_OBJECTS, Primitives, primitives
 from .ray_tree import (
     OWN_TERMS,
     broadcast_rays,
@@ -113,13 +114,17 @@ class _Reverse(NamedTuple):
 
 
 def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True,
-                    spread: Array | None = None):
+                    spread: Array | None = None, searched: Primitives | None = None):
     """The image along rays (o, d) of the scene ``build(part)``, and its VJP, with
     the reverse pass over the tree written out by hand (see the module's docstring).
 
     Returns ``(image, vjp)``: ``image`` a colour (C arrays (N,)), as
     ``trace_rays(build(part), o, d, split=False, spread=spread)["image"]``; ``vjp(ct)``
     maps a cotangent colour of the image to ``(ct_part, ct_o, ct_d, ct_spread)``.
+
+    ``searched``: the scene's primitives with their node tables, made once by the
+    caller (:func:`~diffhall.ray_tree.primitives_once`); the searches in both scans
+    read those tables, which have no derivatives.
 
     ``geometry=False`` says that no leaf of ``part`` moves a ray (``moves_rays``) and
     that (o, d) and the cones' ``spread`` do not depend on it: the rays down the tree
@@ -169,7 +174,7 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True,
 
     def traced(carry: _Forward, xs) -> _Forward:
         own, (reflected, transmitted), counts, _ = trace_node(
-            scene, read_slot(carry.records, xs["node"]), xs["kind"])
+            scene, read_slot(carry.records, xs["node"]), xs["kind"], prims=searched)
         image = tuple(acc + sum(x[c] for x in own) for c, acc in enumerate(carry.image))
         records = put_children(carry.records, reflected, transmitted, xs["children"])
         stored_counts = jax.tree.map(lambda buf, x: put(buf, x, xs["node"], 0),
@@ -218,8 +223,14 @@ def trace_image_vjp(build, part, o: Vec3, d: Vec3, geometry: bool = True,
             # the shadow rays' crossings are kept from the forward scan: they have no
             # derivative, and with 2 lights they are two thirds of a node's ray tests
             def node(p, dr, probes):
-                own, children, _, index = trace_node(frozen(p), {**r, **dr}, xs["kind"],
-                                                     counts, probes, reverse=True)
+                scene = frozen(p)
+                prims = None
+                if searched is not None:
+                    # differentiable primitives of p; the tables, searched only, as made
+                    prims = dataclasses.replace(primitives(scene), tables=searched.tables,
+                                                table_groups=searched.table_groups)
+                own, children, _, index = trace_node(scene, {**r, **dr}, xs["kind"],
+                                                     counts, probes, reverse=True, prims=prims)
                 return (own, tuple(map(differentiated, children))), index
 
             _, pullback, node_index = jax.vjp(node, part, differentiated(r), probes,

@@ -350,3 +350,30 @@ def test_the_kernels_run_under_vmap_and_in_float64(scene):
         assert t64.dtype == jnp.float64
         np.testing.assert_array_equal(i64, i64_j)
         np.testing.assert_array_equal(t64, t64_j)
+
+
+def test_loss_and_grad_through_searched_primitives_equals_jax_grad(scene):
+    """loss_and_grad's reverse pass reads the node tables made once for the render
+    (both scans search through them) and differentiates the primitives found: its
+    gradient of the materials and of the meshes' placement equals jax.grad of the
+    same loss."""
+    import equinox as eqx
+
+    with jax.enable_x64(True):
+        s = jax.tree.map(lambda x: x.astype(jnp.float64)
+                         if jnp.issubdtype(x.dtype, jnp.floating) else x, scene)
+        assert bvh.native(s.triangles.hierarchy, intersect._SEARCHED[1][-1])
+        target = dh.render(s.set("materials.plastic.k_dr", 0.5)) + 0.01
+
+        def wrt(s):
+            return s.materials, s.triangles
+
+        def plain(part):
+            return jnp.mean((dh.render(eqx.tree_at(wrt, s, part)) - target) ** 2)
+
+        loss, grad = dh.loss_and_grad(s, target, wrt=wrt)
+        want_loss, want = jax.value_and_grad(plain)(wrt(s))
+        np.testing.assert_allclose(loss, want_loss, rtol=1e-10)
+        for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+        assert float(jnp.abs(grad[1].translate).max()) > 1e-5  # the placement reaches it
