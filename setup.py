@@ -11,6 +11,7 @@ from setuptools import Extension, setup
 search = Extension(
     "diffhall._search",
     sources=["diffhall/_search.cpp"],
+    depends=["diffhall/_search_core.h"],
     include_dirs=[jax.ffi.include_dir()],
     language="c++",
     # -ffp-contract=off: the kernels fuse products and sums where XLA's own loops do

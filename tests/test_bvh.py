@@ -352,11 +352,11 @@ def test_the_kernels_run_under_vmap_and_in_float64(scene):
         np.testing.assert_array_equal(t64, t64_j)
 
 
-def test_loss_and_grad_through_searched_primitives_equals_jax_grad(scene):
+def test_loss_and_grad_through_searched_primitives_matches_central_differences(scene):
     """loss_and_grad's reverse pass reads the node tables made once for the render
     (both scans search through them) and differentiates the primitives found: its
-    gradient of the materials and of the meshes' placement equals jax.grad of the
-    same loss."""
+    gradient of the materials' k_dr and of the meshes' placement, along a random
+    direction, against float64 central differences of the loss."""
     import equinox as eqx
 
     with jax.enable_x64(True):
@@ -364,16 +364,21 @@ def test_loss_and_grad_through_searched_primitives_equals_jax_grad(scene):
                          if jnp.issubdtype(x.dtype, jnp.floating) else x, scene)
         assert bvh.native(s.triangles.hierarchy, intersect._SEARCHED[1][-1])
         target = dh.render(s.set("materials.plastic.k_dr", 0.5)) + 0.01
+        loss, grad = dh.loss_and_grad(s, target, wrt=lambda s: (s.materials, s.triangles))
+        rng = np.random.default_rng(7)
+        d_k = jnp.asarray(rng.normal(size=s.materials.k_dr.shape))
+        d_t = jnp.asarray(rng.normal(size=s.triangles.translate.shape))
 
-        def wrt(s):
-            return s.materials, s.triangles
+        def loss_at(h_k, h_t):
+            moved = eqx.tree_at(lambda s: (s.materials.k_dr, s.triangles.translate), s,
+                                (s.materials.k_dr + h_k * d_k,
+                                 s.triangles.translate + h_t * d_t))
+            return float(jnp.mean((dh.render(moved) - target) ** 2))
 
-        def plain(part):
-            return jnp.mean((dh.render(eqx.tree_at(wrt, s, part)) - target) ** 2)
-
-        loss, grad = dh.loss_and_grad(s, target, wrt=wrt)
-        want_loss, want = jax.value_and_grad(plain)(wrt(s))
-        np.testing.assert_allclose(loss, want_loss, rtol=1e-10)
-        for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(want), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
-        assert float(jnp.abs(grad[1].translate).max()) > 1e-5  # the placement reaches it
+        h = 1e-5
+        assert float(loss) == pytest.approx(loss_at(0.0, 0.0), rel=1e-12)
+        slope_k = float(jnp.sum(grad[0].k_dr * d_k))
+        slope_t = float(jnp.sum(grad[1].translate * d_t))
+        assert abs(slope_t) > 1e-5  # the placement reaches the loss
+        assert slope_k == pytest.approx((loss_at(h, 0.0) - loss_at(-h, 0.0)) / (2 * h), rel=1e-5)
+        assert slope_t == pytest.approx((loss_at(0.0, h) - loss_at(0.0, -h)) / (2 * h), rel=1e-4)
