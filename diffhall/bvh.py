@@ -2,8 +2,10 @@
 
 A hierarchy's shape is static structure, built once in NumPy when the scene is made
 (:func:`build`): a complete binary tree over slots, ``leaf_size`` slots to a leaf,
-each node's primitives split in two halves at their median along the longest extent
-of their centres. What it stores is the order of the primitives in the slots. The
+each node's primitives split in two where the surface area heuristic is least among
+the splits its two halves of slots can hold (a node may have empty slots: the tree
+has the next power of two of them). What it stores is the order of the primitives
+in the slots. The
 boxes are values: every render computes them from the primitives as they are then
 (:func:`node_boxes`), so a primitive that has moved (a fit of positions, a mesh's
 placement) is still found, only less quickly, and changing a value never recompiles.
@@ -91,12 +93,63 @@ class Hierarchy:
         return 1 << self.depth
 
 
-def build(centres: np.ndarray, leaf_size: int = LEAF_SIZE) -> Hierarchy:
-    """A hierarchy over primitives with these centres (n, 3): level by level, every
-    node's primitives sorted along the longest extent of their centres and split
-    into halves (the first one the larger), all nodes of a level at once."""
+def _box_area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Surface areas of boxes (3, ...), coordinates first; 0 for an empty one
+    (lo > hi)."""
+    e = hi - lo
+    np.maximum(e, 0.0, out=e)
+    e[~np.isfinite(e)] = 0.0
+    return 2.0 * (e[0] * e[1] + e[1] * e[2] + e[2] * e[0])
+
+
+def _split_costs(key: np.ndarray, s: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every node of a level (rows of slots ``s``, -1 empty), its slots ordered by
+    their primitives' ``key``, and the surface area heuristic's cost of splitting them
+    after the first k of them, for k = 0 .. size - 1 (inf where the halves of the
+    tree's layout cannot take the split). ``lo``, ``hi``: the primitives' boxes
+    (3, n + 1), coordinates first, the last an empty box."""
+    size = s.shape[1]
+    half = size // 2
+    # stable: ties keep the slots' order, so the build is deterministic
+    ids = np.take_along_axis(s, np.argsort(np.where(s >= 0, key, np.inf), axis=1,
+                                           kind="stable"), axis=1)
+    # the sweeps run along the slots, fastest with the longer of the two axes innermost
+    by_node = s.shape[0] > size
+    at = ids.T if by_node else ids
+    box_lo, box_hi = lo[:, at], hi[:, at]  # an empty slot (-1) takes the empty box
+    sweep = 1 if by_node else 2
+    rev = (slice(None), slice(None, None, -1)) if by_node else (Ellipsis, slice(None, None, -1))
+    left = _box_area(np.minimum.accumulate(box_lo, axis=sweep),
+                     np.maximum.accumulate(box_hi, axis=sweep))
+    right = _box_area(np.minimum.accumulate(box_lo[rev], axis=sweep)[rev],
+                      np.maximum.accumulate(box_hi[rev], axis=sweep)[rev])
+    if by_node:
+        left, right = left.T, right.T
+    k = np.arange(size)[None, :]
+    # the first k slots go left: the left box is the prefix up to k - 1, the right the
+    # suffix from k
+    cost = np.full(s.shape, np.inf)
+    cost[:, 1:] = left[:, :-1] * k[:, 1:] + right[:, 1:] * (count[:, None] - k[:, 1:])
+    allowed = ((k >= np.maximum(1, count[:, None] - half)) & (k <= half)
+               & (k <= count[:, None] - 1))
+    return ids, np.where(allowed, cost, np.inf)
+
+
+def build(centres: np.ndarray, lo: np.ndarray | None = None, hi: np.ndarray | None = None,
+          leaf_size: int = LEAF_SIZE) -> Hierarchy:
+    """A hierarchy over primitives with these centres (n, 3) and boxes (lo, hi; the
+    centres where not given): level by level, for all nodes of a level at once, each
+    node's primitives sorted along each axis by their centres and split where the
+    surface area heuristic is least (the sum over both children of their boxes' area
+    times their number of primitives) among the splits both halves of the node's
+    slots can hold."""
     centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     n = len(centres)
+    # float32 is enough to choose splits by, and halves the sweeps' memory traffic
+    boxes = [np.concatenate([np.asarray(centres if b is None else b, np.float32).reshape(-1, 3).T,
+                             np.full((3, 1), empty, np.float32)], axis=1)
+             for b, empty in ((lo, np.inf), (hi, -np.inf))]
     depth = 0
     while leaf_size << depth < n:
         depth += 1
@@ -109,19 +162,27 @@ def build(centres: np.ndarray, leaf_size: int = LEAF_SIZE) -> Hierarchy:
         size = capacity // nodes
         s = slots.reshape(nodes, size)
         valid = s >= 0
-        c = centres[np.where(valid, s, 0)]
-        lo = np.where(valid[..., None], c, np.inf).min(axis=1)
-        hi = np.where(valid[..., None], c, -np.inf).max(axis=1)
-        extent = np.where(np.isfinite(hi - lo), hi - lo, 0.0)
-        axis = np.argmax(extent, axis=1)
-        split_axis[nodes:2 * nodes] = axis
-        key = np.take_along_axis(c, axis[:, None, None], axis=2)[..., 0]
-        key = np.where(valid, key, np.inf)
-        # ties broken by the primitive's number: the build is deterministic
-        order = np.lexsort((np.where(valid, s, capacity), key), axis=1)
-        s = np.take_along_axis(s, order, axis=1)
         count = valid.sum(axis=1)
-        left = (count + 1) // 2
+        at = np.where(valid, s, 0)
+        c = centres[at]
+        splits = [_split_costs(c[..., a], s, *boxes, count) for a in range(3)]
+        # of equal costs (two primitives split any way cost the same), the axis along
+        # which the centres extend furthest: the traversal's near-first order is then
+        # the most telling
+        extent = (np.where(valid[..., None], c, -np.inf).max(axis=1)
+                  - np.where(valid[..., None], c, np.inf).min(axis=1))
+        preference = np.argsort(-np.where(np.isfinite(extent), extent, 0.0), axis=1,
+                                kind="stable")  # (node, 3): the axes, longest first
+        costs = np.stack([cost for _, cost in splits], axis=1)  # (node, axis, k)
+        costs = np.take_along_axis(costs, preference[..., None], axis=1)
+        flat = np.argmin(costs.reshape(nodes, -1), axis=1)
+        axis = np.take_along_axis(preference, (flat // size)[:, None], axis=1)[:, 0]
+        left = flat % size
+        # a node of one primitive or none keeps it on the left
+        axis = np.where(count >= 2, axis, 0)
+        left = np.where(count >= 2, left, count)
+        split_axis[nodes:2 * nodes] = axis
+        s = np.stack([ordered for ordered, _ in splits])[axis, np.arange(nodes)]
         half = size // 2
         position = np.arange(size)[None, :]
         to_right = position >= left[:, None]

@@ -866,7 +866,7 @@ def make_scene(
             center=_array(np.asarray(sph_c, dtype=float).reshape(-1, 3)),
             radius=_array(np.asarray(sph_r, dtype=float).reshape(-1)),
             material=tuple(sph_m),
-            hierarchy=(bvh.build(np.asarray(sph_c, dtype=float).reshape(-1, 3))
+            hierarchy=(_sphere_hierarchy(sph_c, sph_r)
                        if len(sph_m) >= bvh.min_primitives("spheres") else None),
         ),
         planes=Planes(
@@ -900,8 +900,15 @@ def _with_hierarchy(triangles: Triangles) -> Triangles:
     there are enough of them to be searched so."""
     if len(triangles.material) < bvh.min_primitives("triangles"):
         return triangles
-    centres = np.asarray(triangles.placed_vertices(), dtype=float).mean(axis=1)
-    return dataclasses.replace(triangles, hierarchy=bvh.build(centres))
+    corners = np.asarray(triangles.placed_vertices(), dtype=float)
+    return dataclasses.replace(triangles, hierarchy=bvh.build(
+        corners.mean(axis=1), corners.min(axis=1), corners.max(axis=1)))
+
+
+def _sphere_hierarchy(centres, radii) -> bvh.Hierarchy:
+    c = np.asarray(centres, dtype=float).reshape(-1, 3)
+    r = np.abs(np.asarray(radii, dtype=float).reshape(-1, 1))
+    return bvh.build(c, c - r, c + r)
 
 
 _WARNED: set[str] = set()

@@ -116,15 +116,30 @@ def render():
     return jax.jit(dh.render)
 
 
+def test_a_node_splits_where_the_surface_area_heuristic_is_least():
+    # two clusters along x, of 2 and 4 unit boxes, in 8 slots: a split at the median
+    # (3 | 3) would put a box of the far cluster on the near side; the heuristic
+    # splits between the clusters (2 | 4, both halves of 4 slots can hold that), then
+    # the cluster of 4 in two
+    centres = np.array([[0.0, 0, 0], [1, 0, 0], [10, 0, 0], [11, 0, 0], [12, 0, 0],
+                        [13, 0, 0]])[[3, 0, 5, 2, 1, 4]]
+    h = bvh.build(centres, centres - 0.5, centres + 0.5)
+    x = np.where(h.order >= 0, centres[np.maximum(h.order, 0), 0], np.nan).reshape(2, 4)
+    np.testing.assert_array_equal(np.sort(x[0][~np.isnan(x[0])]), [0.0, 1.0])
+    np.testing.assert_array_equal(x[1], [10.0, 11.0, 12.0, 13.0])
+    assert h.axis[1] == 0 and h.axis[3] == 0  # split along x, where the boxes spread
+
+
 def test_a_hierarchy_holds_every_primitive_once_and_its_boxes_hold_them():
     rng = np.random.default_rng(1)
     for n in (1, 3, 4, 5, 48, 97, 1000):
         centres = rng.normal(size=(n, 3)) * [5.0, 1.0, 0.1]
         centres[: n // 3] = centres[0]  # many coincident centres
-        h = bvh.build(centres)
+        h = bvh.build(centres, centres - 0.1, centres + 0.2)
         assert sorted(h.order[h.order >= 0].tolist()) == list(range(n))
         assert len(h.order) == h.leaf_size << h.depth and len(h.order) < 2 * max(n, 4)
-        assert h == bvh.build(centres) and hash(h) == hash(bvh.build(centres))
+        again = bvh.build(centres, centres - 0.1, centres + 0.2)
+        assert h == again and hash(h) == hash(again)
         lo = jnp.asarray(centres - 0.1)
         hi = jnp.asarray(centres + 0.2)
         box_lo, box_hi = map(np.asarray, bvh.node_boxes(h, lo, hi))
