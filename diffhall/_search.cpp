@@ -124,28 +124,36 @@ ffi::Error CheckTree(const ffi::AnyBuffer& table, int64_t kind, int64_t leaf_siz
 
 template <typename T>
 void NearestAll(const Tree& tree, const ffi::AnyBuffer& table, const ffi::AnyBuffer& o,
-                const ffi::AnyBuffer& d, T in_plane2, ffi::Result<ffi::AnyBuffer>& t,
-                ffi::Result<ffi::Buffer<ffi::S32>>& index) {
+                const ffi::AnyBuffer& d, const ffi::AnyBuffer& live, T in_plane2,
+                ffi::Result<ffi::AnyBuffer>& t, ffi::Result<ffi::Buffer<ffi::S32>>& index) {
   const T* tab = reinterpret_cast<const T*>(table.untyped_data());
   const T* po = reinterpret_cast<const T*>(o.untyped_data());
   const T* pd = reinterpret_cast<const T*>(d.untyped_data());
+  const T* pl = reinterpret_cast<const T*>(live.untyped_data());
   T* pt = reinterpret_cast<T*>(t->untyped_data());
   int32_t* pi = index->typed_data();
   const int64_t n = static_cast<int64_t>(index->element_count());
+  // a ray that does not exist (live 0) is searched by nobody and hits nothing
+  auto dead = [&](int64_t r) {
+    if (pl[r] > 0) return false;
+    pt[r] = std::numeric_limits<T>::infinity();
+    pi[r] = -1;
+    return true;
+  };
 #if defined(__x86_64__)
   if (Fused()) {
     ForRays(n, [&](int64_t r) {
-      fused::NearestOne(tree, tab, po + 3 * r, pd + 3 * r, in_plane2, pt[r], pi[r]);
+      if (!dead(r)) fused::NearestOne(tree, tab, po + 3 * r, pd + 3 * r, in_plane2, pt[r], pi[r]);
     });
     return;
   }
 #endif
   ForRays(n, [&](int64_t r) {
-    plain::NearestOne(tree, tab, po + 3 * r, pd + 3 * r, in_plane2, pt[r], pi[r]);
+    if (!dead(r)) plain::NearestOne(tree, tab, po + 3 * r, pd + 3 * r, in_plane2, pt[r], pi[r]);
   });
 }
 
-ffi::Error Nearest(ffi::AnyBuffer table, ffi::AnyBuffer o, ffi::AnyBuffer d,
+ffi::Error Nearest(ffi::AnyBuffer table, ffi::AnyBuffer o, ffi::AnyBuffer d, ffi::AnyBuffer live,
                    ffi::Result<ffi::AnyBuffer> t, ffi::Result<ffi::Buffer<ffi::S32>> index,
                    int64_t kind, int64_t leaf_size, int64_t first_leaf, double in_plane2) {
   Tree tree;
@@ -154,12 +162,13 @@ ffi::Error Nearest(ffi::AnyBuffer table, ffi::AnyBuffer o, ffi::AnyBuffer d,
   const size_t n = index->element_count();
   const auto type = table.element_type();
   if (o.element_type() != type || d.element_type() != type || t->element_type() != type ||
-      o.element_count() != 3 * n || d.element_count() != 3 * n || t->element_count() != n)
+      live.element_type() != type || o.element_count() != 3 * n ||
+      d.element_count() != 3 * n || t->element_count() != n || live.element_count() != n)
     return ffi::Error::InvalidArgument("diffhall search: rays do not match the table");
   if (type == ffi::DataType::F32)
-    NearestAll<float>(tree, table, o, d, static_cast<float>(in_plane2), t, index);
+    NearestAll<float>(tree, table, o, d, live, static_cast<float>(in_plane2), t, index);
   else if (type == ffi::DataType::F64)
-    NearestAll<double>(tree, table, o, d, in_plane2, t, index);
+    NearestAll<double>(tree, table, o, d, live, in_plane2, t, index);
   else
     return ffi::Error::InvalidArgument("diffhall search: float32 or float64 only");
   return ffi::Error::Success();
@@ -226,6 +235,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffhallNearest, Nearest,
                                   .Arg<ffi::AnyBuffer>()  // node table
                                   .Arg<ffi::AnyBuffer>()  // origins (N, 3)
                                   .Arg<ffi::AnyBuffer>()  // directions (N, 3)
+                                  .Arg<ffi::AnyBuffer>()  // live (N,): 0, hits nothing
                                   .Ret<ffi::AnyBuffer>()  // t (N,)
                                   .Ret<ffi::Buffer<ffi::S32>>()  // index (N,)
                                   .Attr<int64_t>("kind")

@@ -175,6 +175,9 @@ inline void CrossingsOne(const Tree& tree, const T* table, const T* o, const T* 
   T inv_d[3];
   InverseDirection(d, inv_d);
   std::fill(counts, counts + groups, T(0));
+  // nothing lies strictly between 0 and a t_max of 0 (a shadow ray of a ray that hit
+  // nothing), and the traversal in JAX finds nothing there either
+  if (!(t_max > 0)) return;
   T dark = 0;
   int32_t stack[kStack];
   int top = 0;
@@ -186,10 +189,9 @@ inline void CrossingsOne(const Tree& tree, const T* table, const T* o, const T* 
       const T* ids = row + kBox + tree.leaf_size * tree.width;
       for (int64_t j = 0; j < tree.leaf_size; ++j) {
         const int32_t group = static_cast<int32_t>(ids[j]);
-        if (group < 0) continue;
+        if (group < 0 || group >= groups) continue;
         const T crossed =
             Crossings(tree.kind, row + kBox + j * tree.width, o, d, t_max, in_plane2);
-        if (group >= groups) continue;
         counts[group] += crossed;
         dark += crossed * opaque[group];
       }

@@ -307,9 +307,10 @@ def _meets(row: Array, o: Array, inv_d: Array, t_limit: Array) -> Array:
 
 
 def nearest(h: Hierarchy, table: Array, width: int, leaf_test, o: Array, d: Array,
-            kernel: Kernel | None = None) -> tuple[Array, Array]:
+            kernel: Kernel | None = None, live: Array | None = None) -> tuple[Array, Array]:
     """Each ray's nearest hit among the hierarchy's primitives: (t, index) arrays (N,),
-    inf and -1 where there is none; of equal distances, the smallest index.
+    inf and -1 where there is none; of equal distances, the smallest index. ``live``
+    (N,): rays where it is False are not searched and hit nothing (all are, if None).
 
     ``table``: :func:`node_table` with rows of ``width``. ``leaf_test(rows, ids, o,
     d)`` gives one ray's t over a leaf's slots, from their rows (L, width) and ids
@@ -322,11 +323,12 @@ def nearest(h: Hierarchy, table: Array, width: int, leaf_test, o: Array, d: Arra
     the node's split (by the sign of the ray's direction along its axis) and notes
     in a trail (a bit per level) that the other child is still to be visited; else
     it goes to the deepest such child (:func:`_pending`)."""
+    live = jnp.ones(o.shape[0], bool) if live is None else live
     if native(h, kernel):
-        return _native_nearest(h, kernel, table, o, d)
+        return _native_nearest(h, kernel, table, o, d, live)
     first_leaf = h.first_leaf
 
-    def one(o, d):
+    def one(o, d, live):
         inv_d = _inverse_direction(d)
 
         def body(state):
@@ -347,11 +349,12 @@ def nearest(h: Hierarchy, table: Array, width: int, leaf_test, o: Array, d: Arra
             trail = jnp.where(descend, trail | (1 << (level + 1)), trail_after)
             return node, trail, t_best, best
 
-        state = (jnp.int32(1), jnp.int32(0), jnp.asarray(jnp.inf, o.dtype), jnp.int32(-1))
+        state = (jnp.where(live, 1, 0).astype(jnp.int32), jnp.int32(0),
+                 jnp.asarray(jnp.inf, o.dtype), jnp.int32(-1))
         _, _, t, i = jax.lax.while_loop(lambda s: s[0] != 0, body, state)
         return t, i
 
-    return _in_chunks(one, o, d)
+    return _in_chunks(one, o, d, live)
 
 
 def _pending(node: Array, level: Array, trail: Array) -> tuple[Array, Array]:
@@ -399,7 +402,9 @@ def crossings(h: Hierarchy, table: Array, width: int, leaf_crossings, o: Array, 
             node = jnp.where(met & ~leaf, 2 * node, _next(node))
             return jnp.where(dark >= 2.0, 0, node), counts, dark
 
-        state = (jnp.int32(1), jnp.zeros(n_groups, o.dtype), jnp.zeros((), o.dtype))
+        # nothing lies strictly between 0 and a t_max of 0: no node to visit
+        state = (jnp.where(t_max > 0, 1, 0).astype(jnp.int32), jnp.zeros(n_groups, o.dtype),
+                 jnp.zeros((), o.dtype))
         return jax.lax.while_loop(lambda s: s[0] != 0, body, state)[1]
 
     return _in_chunks(one, o, d, t_max)
@@ -463,15 +468,15 @@ def _native_inputs(*arrays: Array) -> list[Array]:
     return [jax.lax.stop_gradient(jnp.asarray(x, dtype)) for x in arrays]
 
 
-def _native_nearest(h: Hierarchy, kernel: Kernel, table: Array, o: Array, d: Array
-                    ) -> tuple[Array, Array]:
-    table, o, d = _native_inputs(table, o, d)
+def _native_nearest(h: Hierarchy, kernel: Kernel, table: Array, o: Array, d: Array,
+                    live: Array) -> tuple[Array, Array]:
+    table, o, d, live = _native_inputs(table, o, d, live)
     n = o.shape[0]
     call = jax.ffi.ffi_call(KERNELS["nearest"],
                             (jax.ShapeDtypeStruct((n,), o.dtype),
                              jax.ShapeDtypeStruct((n,), jnp.int32)),
                             vmap_method="sequential")
-    return tuple(call(table, o, d, **_kernel_attributes(h, kernel)))
+    return tuple(call(table, o, d, live, **_kernel_attributes(h, kernel)))
 
 
 def _native_crossings(h: Hierarchy, kernel: Kernel, table: Array, o: Array, d: Array,

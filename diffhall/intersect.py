@@ -254,9 +254,10 @@ jax.tree_util.register_dataclass(
                                 "edge1", "edge2", "corner_normals"], meta_fields=[])
 
 
-def nearest_hit(prims: Primitives, o: Vec3, d: Vec3) -> Hit:
+def nearest_hit(prims: Primitives, o: Vec3, d: Vec3, live: Array | None = None) -> Hit:
     """The nearest surface at t > 0 along each ray (spheres seen from inside, and the
-    back faces of triangles, included).
+    back faces of triangles, included). ``live`` (the rays' shape): rays where it is
+    False hit nothing, and where a hierarchy searches, are not searched.
 
     Which object is nearest has no derivative; t's derivative is that of the hit
     object's root alone (:func:`_hit_distance`), and the normal is formed once from
@@ -271,7 +272,7 @@ def nearest_hit(prims: Primitives, o: Vec3, d: Vec3) -> Hit:
     shape = jnp.broadcast_shapes(o.x.shape, d.x.shape)
     t_best = jnp.full(shape, jnp.inf, prims.point.x.dtype)
     index = jnp.full(t_best.shape, -1)
-    searched = _searched_nearest(stop(prims), stop(o), stop(d))
+    searched = _searched_nearest(stop(prims), stop(o), stop(d), live)
     for kind, (t_kind, offset, n) in enumerate(zip(roots, first, kinds)):
         if not n and offset:  # no object of the kind (the first kind's inf column stays)
             continue
@@ -282,6 +283,8 @@ def nearest_hit(prims: Primitives, o: Vec3, d: Vec3) -> Hit:
         closer = best < t_best
         index = jnp.where(closer, arg, index)
         t_best = jnp.minimum(best, t_best)
+    if live is not None:
+        t_best = jnp.where(live, t_best, jnp.inf)
     hit = t_best < jnp.inf
     index = jnp.where(hit, index, -1)
     # stored: the tangents below read them, and XLA would otherwise repeat the whole
@@ -403,12 +406,15 @@ def _digest(group_of: np.ndarray) -> str:
     return hashlib.sha256(np.asarray(group_of, np.int64).tobytes()).hexdigest()
 
 
-def _searched_nearest(prims: Primitives, o: Vec3, d: Vec3) -> dict:
+def _searched_nearest(prims: Primitives, o: Vec3, d: Vec3, live: Array | None = None
+                      ) -> dict:
     """Per kind searched through its hierarchy (0 spheres, 2 triangles), each ray's
     nearest root and its object, (t, index) as :func:`nearest_hit` finds them by brute
-    force (inf and -1 where none)."""
+    force (inf and -1 where none, and where ``live`` is False: those are not
+    searched)."""
     out = {}
     o_rows, d_rows, shape = _rays(o, d)
+    live_rows = None if live is None else jnp.broadcast_to(live, shape).reshape(-1)
     for kind, field, rows_of, width, roots, _, kernel in _SEARCHED:
         h = getattr(prims, field)
         if h is None:
@@ -418,7 +424,7 @@ def _searched_nearest(prims: Primitives, o: Vec3, d: Vec3) -> dict:
             table = prims.tables[kind][0]
         else:
             table = _node_table(prims, h, rows_of, np.arange(offset, offset + len(h.order)))
-        t, i = bvh.nearest(h, table, width, roots, o_rows, d_rows, kernel)
+        t, i = bvh.nearest(h, table, width, roots, o_rows, d_rows, kernel, live_rows)
         out[kind] = t.reshape(shape), i.reshape(shape)
     return out
 

@@ -153,7 +153,10 @@ def trace_node(scene: Scene, r: dict, kind: Array, counts: list[tuple] | None = 
     if prims is None:
         prims = primitives(scene)
     mats = object_materials(scene)
-    s = surface_at(scene, prims, mats, r["o"], r["d"], (r["w"], r["spread"]), probes)
+    # a ray that does not exist has throughput 0 (so has every ray below it): it is not
+    # searched for, and hits nothing
+    s = surface_at(scene, prims, mats, r["o"], r["d"], (r["w"], r["spread"]), probes,
+                   live=r["exists"] > 0.5)
     # the throughput: the parent's "from surfaces" factor times the parent's throughput
     from_reflection = channels(hall.specular_reflection_from_surfaces,
                                r["k"], r["F"], r["throughput"], r["T"], s.t, s.hit)

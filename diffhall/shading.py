@@ -266,15 +266,17 @@ class Surface:
 
 
 def surface_at(scene: Scene, prims: Primitives, mats: ObjectMaterials, o: Vec3, d: Vec3,
-               cone: tuple[Array, Array], probes: dict | None = None) -> Surface:
+               cone: tuple[Array, Array], probes: dict | None = None,
+               live: Array | None = None) -> Surface:
     """Trace rays (o, d) to their nearest hits and gather the material there.
 
     ``cone``: each ray's cone, its width at the origin and its spread angle
     (docs/model.md's footprints), which decide the footprint that filters textures.
     ``probes`` (see :func:`diffhall.reverse_pass.material_probes`), if given, are added
     to the values looked up: zeros whose cotangents are the per-ray cotangents of those
-    values."""
-    h = nearest_hit(prims, o, d)
+    values. ``live``: as for :func:`diffhall.intersect.nearest_hit`; False for rays
+    that do not exist, which then hit nothing."""
+    h = nearest_hit(prims, o, d, live)
     if h.N_shading is h.N_out:  # no mesh: the shading normal is the geometric one
         h.index, h.t, h.P, h.N_out = fusion_barrier(
             (h.index.astype(h.t.dtype), h.t, h.P, h.N_out), d.x)
@@ -563,7 +565,10 @@ def local_terms(scene: Scene, prims: Primitives, mats: ObjectMaterials, s: Surfa
         if counts is None:
             # stored: reverse mode then reads them instead of re-running every crossing
             # test in each of the shadow product's transposes
-            crossed = fusion_barrier(crossing_counts(prims, mats, s.P, s.N, L, dist), s.t)
+            # a ray that hit nothing has no local terms: its shadow rays, cut to
+            # length 0, cross nothing and cost no search
+            crossed = fusion_barrier(crossing_counts(prims, mats, s.P, s.N, L,
+                                                     jnp.where(s.hit, dist, 0.0)), s.t)
         else:
             crossed = counts[j]
         used.append(crossed)

@@ -367,6 +367,43 @@ def test_the_kernels_run_under_vmap_and_in_float64(scene):
         np.testing.assert_array_equal(t64, t64_j)
 
 
+def test_rays_that_do_not_exist_are_not_searched_and_hit_nothing(scene):
+    # the tree's rays below a miss or a total internal reflection: both ways of
+    # searching find nothing for them (their nearest hit with live False, their shadow
+    # rays' crossings with t_max 0) and what they find for the others is unchanged
+    h = scene.spheres.hierarchy
+    kernel = intersect._SEARCHED[0][-1]
+    prims = intersect.primitives(scene)
+    rng = np.random.default_rng(8)
+    o = rng.uniform(-4.0, 4.0, (300, 3))
+    centres = np.asarray(scene.spheres.center)[rng.integers(0, h.order.max() + 1, 300)]
+    d = centres + rng.normal(0.0, 0.2, (300, 3)) - o
+    o, d = (jnp.asarray(x, jnp.float32) for x in (o, d / np.linalg.norm(d, axis=-1,
+                                                                      keepdims=True)))
+    live = jnp.asarray(rng.uniform(size=300) < 0.5)
+    t_max = jnp.where(live, 5.0, 0.0).astype(jnp.float32)
+    ids = np.arange(len(h.order))
+    table = intersect._node_table(prims, h, intersect._sphere_rows, ids)
+    groups = intersect._node_table(prims, h, intersect._sphere_rows, ids % 3)
+    opaque = jnp.asarray([0.0, 1.0, 0.0], jnp.float32)
+    found = {}
+    for way in (h, dataclasses.replace(h, native=False)):
+        found[way.native] = jax.jit(lambda o, d, live, t_max, way=way: (
+            bvh.nearest(way, table, 4, intersect._sphere_leaf_roots, o, d, kernel),
+            bvh.nearest(way, table, 4, intersect._sphere_leaf_roots, o, d, kernel, live),
+            bvh.crossings(way, groups, 4, intersect._sphere_leaf_crossings, o, d, t_max, 3,
+                          opaque, kernel)))(o, d, live, t_max)
+    for (t_all, i_all), (t, i), counts in found.values():
+        assert (np.asarray(i_all)[np.asarray(live)] >= 0).mean() > 0.5
+        np.testing.assert_array_equal(i, np.where(live, i_all, -1))
+        np.testing.assert_array_equal(t, np.where(live, t_all, np.inf))
+        assert np.all(np.asarray(counts)[~np.asarray(live)] == 0.0)
+        assert np.asarray(counts)[np.asarray(live)].sum() > 0
+    # the nearest hits are the same to the bit (crossings may differ on grazing rays)
+    for a, b in zip(jax.tree.leaves(found[True][:2]), jax.tree.leaves(found[False][:2])):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_loss_and_grad_through_searched_primitives_matches_central_differences(scene):
     """loss_and_grad's reverse pass reads the node tables made once for the render
     (both scans search through them) and differentiates the primitives found: its
