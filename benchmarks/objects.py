@@ -13,10 +13,10 @@ kernels (``in_jax``). Prints one JSON object.
 
 Throughput counts ray queries as ``python -m benchmarks`` does (benchmarks/run.py):
 pixels x tree segments (2^(depth + 1) - 1) x (1 + lights) for diffhall, at most
-pixels x 7 for Mitsuba 3's path tracer at max_depth 4. At 256², ``vs_mitsuba`` is
-diffhall's throughput over Mitsuba 3's on the same scene, from Mitsuba's forward
-times in :data:`MITSUBA_256_S`: Mitsuba cannot run on a machine without libLLVM 16
-or newer (benchmarks/mitsuba_peer.py), so they are not measured in the same run.
+pixels x 7 for Mitsuba 3's path tracer at max_depth 4. ``vs_mitsuba`` is diffhall's
+throughput over Mitsuba 3's on the same scene, measured in the same run by
+``python -m benchmarks.mitsuba_peer objects`` in a process of its own (``--no-peer``
+leaves it out; without Mitsuba, ``mitsuba`` says why it was skipped).
 """
 
 from __future__ import annotations
@@ -30,12 +30,6 @@ import time
 import numpy as np
 
 SPHERE_COUNTS = (1, 64, 256, 1024, 2048)
-MITSUBA_256_S = {"256 spheres": 0.077, "1024 spheres": 0.262,
-                 "torus knot (100,000 triangles), plastic": 0.026}
-"""Mitsuba 3's forward times (llvm_ad_rgb, path, max_depth 4, spp 1) of these scenes
-at 256², measured on a 2-core AMD EPYC (AVX-512) like the one the table in
-docs/performance.md comes from."""
-MITSUBA_QUERIES_PER_PIXEL = 7  # 4 path segments and 3 emitter rays, an upper bound
 MESHES = (("icosphere 4 (5,120 triangles), glass", "icosphere", "glass"),
           ("torus knot (100,000 triangles), plastic", "torus_knot", "plastic"))
 
@@ -144,30 +138,56 @@ def time_scene(scene, repeats: int) -> dict:
     return dict(compile_s=round(compile_s, 2), forward_s=round(statistics.median(times), 4))
 
 
+def scenes(size: int, only: str | None = None) -> list:
+    """(name, make, both) for each scene: ``make()`` builds it at size²; ``both``: it
+    is also timed the other way."""
+    out = []
+    if only != "meshes":
+        out += [(f"{n} spheres", lambda n=n: spheres_scene(n, size), True)
+                for n in SPHERE_COUNTS]
+    if only != "spheres":
+        out += [(MESHES[0][0], lambda: mesh_scene(4, "glass", size), True),
+                # by brute force, 100,000 triangles take minutes a render
+                (MESHES[1][0], lambda: knot_scene(size), False)]
+    return out
+
+
+def peer(size: int, repeats: int) -> dict:
+    """Mitsuba 3's forward times of the same scenes, from its own process."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    p = subprocess.run([sys.executable, "-m", "benchmarks.mitsuba_peer", "objects",
+                        str(size), str(repeats)], cwd=root, capture_output=True, text=True)
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
+    if p.returncode != 0 or not lines:
+        return {"error": f"exit {p.returncode}: " + " | ".join(p.stderr.splitlines()[-3:])}
+    return json.loads(lines[-1])
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("size", type=int)
     p.add_argument("--repeats", type=int, default=3)
-    a = p.parse_args(argv)
     p.add_argument("--only", choices=("spheres", "meshes"), default=None)
+    p.add_argument("--no-peer", action="store_true", help="leave Mitsuba 3 out")
     a = p.parse_args(argv)
+    from .mitsuba_peer import MITSUBA_QUERIES_PER_SAMPLE
+
     out = {"size": a.size, "scenes": {}}
-    scenes = []
-    if a.only != "meshes":
-        scenes += [(f"{n} spheres", lambda n=n: spheres_scene(n, a.size), True)
-                   for n in SPHERE_COUNTS]
-    if a.only != "spheres":
-        scenes += [(MESHES[0][0], lambda: mesh_scene(4, "glass", a.size), True),
-                   # by brute force, 100,000 triangles take minutes a render
-                   (MESHES[1][0], lambda: knot_scene(a.size), False)]
-    for key, make, both in scenes:
+    if not a.no_peer:
+        out["mitsuba"] = peer(a.size, a.repeats)
+        print(f"Mitsuba 3: {out['mitsuba']}", flush=True)
+    mitsuba = out.get("mitsuba", {}).get("scenes", {})
+    for key, make, both in scenes(a.size, a.only):
         scene = make()
         row = dict(searched=searched(scene), **time_scene(scene, a.repeats))
         queries = a.size * a.size * (2 ** (scene.depth + 1) - 1) * (1 + scene.lights.color.shape[0])
         row["mrays_per_s"] = round(queries / row["forward_s"] / 1e6, 2)
-        if a.size == 256 and key in MITSUBA_256_S:
-            mitsuba = a.size * a.size * MITSUBA_QUERIES_PER_PIXEL / MITSUBA_256_S[key] / 1e6
-            row["vs_mitsuba"] = round(row["mrays_per_s"] / mitsuba, 2)
+        if key in mitsuba:
+            theirs = a.size * a.size * MITSUBA_QUERIES_PER_SAMPLE / mitsuba[key]["forward_s"] / 1e6
+            row["vs_mitsuba"] = round(row["mrays_per_s"] / theirs, 2)
         if both:
             row["other"] = time_scene(other_way(scene), a.repeats)
         if any(searched(scene).values()):
