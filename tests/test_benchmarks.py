@@ -92,3 +92,36 @@ def test_without_dispersion_traces_one_index_per_glass():
 
     scene = dh.load_scene(DISPERSION_SCENE)
     assert scene.dispersive and not without_dispersion(scene).dispersive
+
+
+def test_the_peer_writes_meshes_as_ply_files_mitsuba_reads(tmp_path):
+    import numpy as np
+
+    from benchmarks.mitsuba_peer import write_ply
+
+    corners = np.arange(18, dtype=float).reshape(2, 3, 3)
+    normals = np.tile([0.0, 0.0, 2.0], (2, 3, 1))
+    write_ply(str(tmp_path / "m.ply"), corners, normals)
+    data = (tmp_path / "m.ply").read_bytes()
+    header, body = data.split(b"end_header\n")
+    assert b"element vertex 6" in header and b"element face 2" in header
+    assert header.count(b"property float") == 6
+    vertex = np.frombuffer(body[:6 * 6 * 4], "<f4").reshape(6, 6)
+    np.testing.assert_array_equal(vertex[:, :3], corners.reshape(6, 3))
+    np.testing.assert_array_equal(vertex[:, 3:], np.tile([0.0, 0.0, 1.0], (6, 1)))  # unit
+    faces = np.frombuffer(body[6 * 6 * 4:], [("n", "u1"), ("index", "<i4", (3,))])
+    assert faces["n"].tolist() == [3, 3]
+    assert faces["index"].tolist() == [[0, 1, 2], [3, 4, 5]]
+
+
+def test_the_objects_peer_says_why_it_is_skipped_without_mitsuba():
+    import importlib.util
+
+    import pytest
+
+    if importlib.util.find_spec("mitsuba") is not None:
+        pytest.skip("Mitsuba 3 is installed: the peer runs (benchmarks.objects)")
+    p = subprocess.run([sys.executable, "-m", "benchmarks.mitsuba_peer", "objects", "8", "1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "Mitsuba 3 llvm_ad_rgb unavailable" in json.loads(p.stdout.splitlines()[-1])["skipped"]
