@@ -4,12 +4,12 @@ Random small spheres (a third of them glass) over a checker floor, a glass
 icosphere mesh (5,120 triangles) and the plastic torus knot (100,000 triangles,
 data/meshes/torus_knot.obj) on it, rendered at SIZE², depth 3, spp 1, two lights.
 For each scene: ``compile_s``, tracing, lowering and XLA compilation of the render
-(``jax.jit(...).lower(...).compile()``), and ``forward_s``, the median wall-clock time
-of the compiled render, as the renderer chooses (``searched``: whether a kind went
-through its bounding volume hierarchy, diffhall/bvh.py), where the other way is not
-hopeless the other way (``other``: the hierarchy built, or left out), and where a
-kind is searched, searched by the traversals in JAX instead of diffhall._search's
-kernels (``in_jax``). Prints one JSON object.
+(``jax.jit(...).lower(...).compile()``, the compilation cache off), and
+``forward_s``, the median wall-clock time of the compiled render, as the renderer
+chooses (``searched``: whether a kind went through its bounding volume hierarchy,
+diffhall/bvh.py), where it is not hopeless the other way (``other``: the hierarchy
+built, or left out), and where a kind is searched, searched by the traversals in JAX
+instead of diffhall._search's kernels (``in_jax``). Prints one JSON object.
 
 Throughput counts ray queries as ``python -m benchmarks`` does (benchmarks/run.py):
 pixels x tree segments (2^(depth + 1) - 1) x (1 + lights) for diffhall, at most
@@ -199,4 +199,6 @@ def main(argv: list[str] | None = None) -> None:
 
 if __name__ == "__main__":
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    # compile_s is a compilation, not a load from the compilation cache (docs/cache.md)
+    os.environ["DIFFHALL_CACHE"] = "0"
     main()
