@@ -69,16 +69,24 @@ def other_way(scene):
 
     from diffhall import bvh
 
-    def flip(group, centres):
+    def flip(group, boxes):
         if group is None or not len(group.material):
             return group
         return dataclasses.replace(
-            group, hierarchy=None if group.hierarchy is not None else bvh.build(centres()))
+            group, hierarchy=None if group.hierarchy is not None else bvh.build(*boxes()))
+
+    def sphere_boxes():
+        c = np.asarray(scene.spheres.center)
+        r = np.asarray(scene.spheres.radius)[:, None]
+        return c, c - r, c + r
+
+    def triangle_boxes():
+        corners = np.asarray(tri.placed_vertices())
+        return corners.mean(axis=1), corners.min(axis=1), corners.max(axis=1)
 
     tri = scene.triangles
-    return scene.replace(
-        spheres=flip(scene.spheres, lambda: np.asarray(scene.spheres.center)),
-        triangles=flip(tri, lambda: np.asarray(tri.placed_vertices()).mean(axis=1)))
+    return scene.replace(spheres=flip(scene.spheres, sphere_boxes),
+                         triangles=flip(tri, triangle_boxes))
 
 
 def in_jax(scene):

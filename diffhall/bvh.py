@@ -114,18 +114,10 @@ def _split_costs(key: np.ndarray, s: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     # stable: ties keep the slots' order, so the build is deterministic
     ids = np.take_along_axis(s, np.argsort(np.where(s >= 0, key, np.inf), axis=1,
                                            kind="stable"), axis=1)
-    # the sweeps run along the slots, fastest with the longer of the two axes innermost
-    by_node = s.shape[0] > size
-    at = ids.T if by_node else ids
-    box_lo, box_hi = lo[:, at], hi[:, at]  # an empty slot (-1) takes the empty box
-    sweep = 1 if by_node else 2
-    rev = (slice(None), slice(None, None, -1)) if by_node else (Ellipsis, slice(None, None, -1))
-    left = _box_area(np.minimum.accumulate(box_lo, axis=sweep),
-                     np.maximum.accumulate(box_hi, axis=sweep))
-    right = _box_area(np.minimum.accumulate(box_lo[rev], axis=sweep)[rev],
-                      np.maximum.accumulate(box_hi[rev], axis=sweep)[rev])
-    if by_node:
-        left, right = left.T, right.T
+    box_lo, box_hi = lo[:, ids], hi[:, ids]  # an empty slot (-1) takes the empty box
+    left = _box_area(np.minimum.accumulate(box_lo, axis=2), np.maximum.accumulate(box_hi, axis=2))
+    right = _box_area(np.minimum.accumulate(box_lo[..., ::-1], axis=2)[..., ::-1],
+                      np.maximum.accumulate(box_hi[..., ::-1], axis=2)[..., ::-1])
     k = np.arange(size)[None, :]
     # the first k slots go left: the left box is the prefix up to k - 1, the right the
     # suffix from k

@@ -906,6 +906,7 @@ def _with_hierarchy(triangles: Triangles) -> Triangles:
 
 
 def _sphere_hierarchy(centres, radii) -> bvh.Hierarchy:
+    """The spheres' hierarchy, built from their boxes."""
     c = np.asarray(centres, dtype=float).reshape(-1, 3)
     r = np.abs(np.asarray(radii, dtype=float).reshape(-1, 1))
     return bvh.build(c, c - r, c + r)
