@@ -162,16 +162,10 @@ def scenes(size: int, only: str | None = None) -> list:
 
 def peer(size: int, repeats: int) -> dict:
     """Mitsuba 3's forward times of the same scenes, from its own process."""
-    import subprocess
-    import sys
+    from .run import _subprocess_json
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    p = subprocess.run([sys.executable, "-m", "benchmarks.mitsuba_peer", "objects",
-                        str(size), str(repeats)], cwd=root, capture_output=True, text=True)
-    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
-    if p.returncode != 0 or not lines:
-        return {"error": f"exit {p.returncode}: " + " | ".join(p.stderr.splitlines()[-3:])}
-    return json.loads(lines[-1])
+    return _subprocess_json(["benchmarks.mitsuba_peer", "objects", str(size), str(repeats)],
+                            timeout=1800)
 
 
 def main(argv: list[str] | None = None) -> None:
