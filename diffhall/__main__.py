@@ -1,7 +1,5 @@
 """``python -m diffhall``: the same as the ``diffhall`` command."""
 
-import sys
+from .cli import run
 
-from .cli import main
-
-sys.exit(main())
+run()

@@ -15,14 +15,17 @@ traceback), 1 for anything else (also one line).
 from __future__ import annotations
 
 import argparse
+import atexit
 import dataclasses
 import importlib.metadata
 import math
+import os
 import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
 
+from . import process
 from .cli_args import add_cache_argument, add_distributed_arguments, add_force_argument
 
 PROG = "diffhall"
@@ -287,11 +290,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             cache.enable()
         # a command is a process's one render or fit: its traced programs are kept
-        # beside the compiled ones, so that the next run traces nothing (docs/cache.md)
+        # beside the compiled ones, so that the next run traces nothing, and the same
+        # command run again loads them while it starts (docs/cache.md)
         from . import traced
 
-        with traced.kept():
+        with traced.kept(hint="\0".join([os.getcwd(), *argv])):
             return _run(func, args)
+
+
+def run() -> None:
+    """The ``diffhall`` command: :func:`main`, and the process ends with its status."""
+    status = main()
+    # every output is whole on disk by now; the interpreter's own teardown (freeing
+    # XLA's programs and every module's objects) would keep the user waiting a third
+    # of a second for nothing they can see
+    with process.lock:  # (an interrupt now ends the process with its own status)
+        atexit._run_exitfuncs()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                status = status or 120  # what Python's exit gives an unflushable stdout
+        os._exit(status)
 
 
 def _run(func: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:

@@ -21,6 +21,14 @@ where a process starts for one render or one fit. In Python, ``with
 diffhall.traced.kept():`` does the same; elsewhere, and for calls under ``jit``,
 ``grad`` or ``vmap`` (the arguments are tracers) or where the cache is off, the
 function is traced and compiled as a plain ``jax.jit`` would.
+
+Loading a program takes time too (a fit's Jacobian: half a second, XLA reading its
+HLO back), and XLA does it without Python's lock. ``kept(hint)`` names the work (the
+command line names it by its arguments): the keys of the programs the last work of
+that name called are stored under the hint, and the next one loads them in a thread
+of its own while the main thread imports, reads the scene and traces what is not
+kept. A program is used only where :func:`call` asks for its key, so a hint that is
+out of date costs a load in that thread and nothing else.
 """
 
 from __future__ import annotations
@@ -30,7 +38,9 @@ import hashlib
 import os
 import pickle
 import re
+import threading
 from collections.abc import Callable
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -42,17 +52,59 @@ FOLDER = "traced"
 """The folder, in the compilation cache's, that holds the kept programs."""
 
 _programs: dict[str, Callable] = {}  # key -> the loaded program, in this process
-_active: list[bool] = []
+_pending: dict[str, Future] = {}  # key -> the program a hint's thread is loading
+_active: list[list[str]] = []  # per kept(): the keys call() asked for, in order
 
 
 @contextlib.contextmanager
-def kept():
-    """Within it, :func:`call` keeps and reuses compiled programs."""
-    _active.append(True)
+def kept(hint: str | None = None):
+    """Within it, :func:`call` keeps and reuses compiled programs. ``hint`` names the
+    work done within (the command line's arguments, say): the programs the last work
+    of that name called are loaded ahead, in a thread (see the module's docstring)."""
+    store = _store() if hint else None
+    hint_key = _hint_key(hint) if store else None
+    before = _prefetch(store, hint_key)
+    used: list[str] = []
+    _active.append(used)
     try:
         yield
     finally:
         _active.pop()
+        if hint_key is not None and used and used != before:
+            store.put(hint_key, "\n".join(used).encode())
+
+
+def _hint_key(hint: str) -> str:
+    """The store's key of the programs a hint names."""
+    return "hint-" + hashlib.sha256(hint.encode()).hexdigest()
+
+
+def _prefetch(store: cache.FolderCache | None, hint_key: str | None) -> list[str]:
+    """Start loading, in a thread, the programs listed under ``hint_key``; their keys."""
+    data = store.get(hint_key) if hint_key is not None else None
+    try:
+        keys = data.decode().split("\n") if data else []
+    except UnicodeDecodeError:
+        keys = []
+    keys = [k for k in keys if re.fullmatch(r"[0-9a-f]{64}", k)
+            and k not in _programs and k not in _pending]
+    if not keys:
+        return keys
+    futures = [_pending.setdefault(k, Future()) for k in keys]
+
+    def load() -> None:
+        for key, future in zip(keys, futures, strict=True):
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                entry = store.get(key)
+                future.set_result(None if entry in (None, _UNSTORABLE)
+                                  else _loaded(entry, key))
+            except BaseException as err:  # noqa: BLE001 - the caller loads it itself
+                future.set_exception(err)
+
+    threading.Thread(target=load, name="diffhall-prefetch", daemon=True).start()
+    return keys
 
 
 def active() -> bool:
@@ -235,7 +287,12 @@ def call(name: str, fn: Callable, *args: Any, static: tuple = (),
     if store is None:
         return jax.jit(fn, compiler_options=compiler_options)(*args)
     key = program_key(name, treedef, leaves, static, compiler_options)
+    if key not in _active[-1]:
+        _active[-1].append(key)
     program = _programs.get(key)
+    if program is None and key in _pending:
+        future = _pending.pop(key)
+        program = _programs[key] = future.result() if future.exception() is None else None
     if program is None:
         data = store.get(key)
         if data == _UNSTORABLE:
@@ -255,6 +312,9 @@ def call(name: str, fn: Callable, *args: Any, static: tuple = (),
 
 def forget() -> None:
     """Drop this process's loaded programs (the files stay)."""
+    for future in _pending.values():
+        future.cancel()
+    _pending.clear()
     _programs.clear()
 
 

@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -328,3 +329,40 @@ def test_a_kept_traced_program_gives_the_same_image(scene, monkeypatch):
     assert not traced.active()
     monkeypatch.setattr(traced, "_store", not_again)
     assert np.asarray(dh.render(scene.set("ambient.color", 0.2))).shape == image.shape
+
+
+def test_a_hinted_run_loads_the_programs_the_last_one_called_ahead(scene, monkeypatch):
+    """``kept(hint)`` (the command line's, named by its arguments) stores the keys of
+    the programs called within it; the next ``kept`` of that hint loads them in a
+    thread before they are asked for, and gives the same image. A hint naming programs
+    that are not there, or not keys at all, loads nothing and changes nothing."""
+    import diffhall as dh
+    from diffhall import traced
+
+    image = np.asarray(dh.render(scene))
+    traced.forget()
+    with traced.kept(hint="test-hint"):
+        assert not traced._pending  # nothing stored under the hint yet
+        np.testing.assert_array_equal(np.asarray(dh.render(scene)), image)
+    store = traced._store()
+    hint_key = traced._hint_key("test-hint")
+    keys = store.get(hint_key).decode().split("\n")
+    assert len(keys) == 1 and store.get(keys[0]) is not None
+
+    traced.forget()
+    loads = []
+    loaded = traced._loaded
+    monkeypatch.setattr(traced, "_loaded", lambda data, key: (
+        loads.append((key, threading.current_thread().name)), loaded(data, key))[1])
+    with traced.kept(hint="test-hint"):
+        assert list(traced._pending) == keys
+        np.testing.assert_array_equal(np.asarray(dh.render(scene)), image)
+    assert loads == [(keys[0], "diffhall-prefetch")]  # once, and not by the caller
+
+    traced.forget()
+    store.put(hint_key, b"\n".join([b"0" * 64, b"not a key", bytes([0xff])]))
+    loads.clear()
+    with traced.kept(hint="test-hint"):
+        np.testing.assert_array_equal(np.asarray(dh.render(scene)), image)
+    assert loads == [(keys[0], "MainThread")]
+    assert store.get(hint_key).decode().split("\n") == keys  # the hint made right

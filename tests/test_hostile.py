@@ -673,6 +673,21 @@ def test_10_the_command_prints_one_line_naming_the_file(work):
     assert (work / "old.png").read_bytes() == OLD and temporaries(work) == []
 
 
+def test_10_the_command_ends_with_its_status_its_output_whole(work, capsys):
+    """The command ends its process as soon as its work is done (diffhall/cli.py's
+    ``run``): what it printed arrives whole, with its status."""
+    assert cli.main(["--help"]) == 0
+    expected = capsys.readouterr().out
+    proc = subprocess.run([sys.executable, "-m", "diffhall", "--help"], cwd=work,
+                          env=child_env(), capture_output=True, text=True, timeout=120)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (0, expected, "")
+    proc = subprocess.run([sys.executable, "-m", "diffhall", "render", "nowhere.toml", "-o",
+                           "out.png"],
+                          cwd=work, env=child_env(), capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2 and "nowhere.toml" in proc.stderr
+
+
 # ----------------------------------------------------------- 11. distributed setup
 
 
