@@ -426,13 +426,12 @@ def fit(
         cam, name, _camera.exposure_path(name) if exposure else None,
         _camera.white_balance_path(name) if white_balance else None)
         for cam, name in zip(cameras, prepared.names))
-    theta0 = _params.start_values(scene, params)
+    theta0, y0 = _start_point(scene, params)
     args = (scene, images, theta0)
     renders = jacobians = 0
 
     # which coordinates the images determine, from the Jacobian at the start
     fn = Residuals(params, cameras, mesh, views, loss_fn)
-    y0 = _params.initial_y(scene, params, theta0)
     at_start = _Evaluation(fn, y0, args)
     renders, jacobians = renders + 1, jacobians + 1
     start_check = identifiability(to_host(at_start.J), _coordinate_index(params))
@@ -570,13 +569,28 @@ def _param_history(params, scene, y_history, steps, theta0) -> dict[str, list]:
     out: dict[str, list] = {path: [] for p in params for path in p.paths}
     if y_history is None:
         return out
-    y_history = jax.tree_util.tree_map(to_host, y_history)  # one gather, not one a step
-    for k in range(steps):
-        y_k = jax.tree_util.tree_map(lambda h, k=k: h[k], y_history)
-        values = _params.reported_values(scene, params, y_k, theta0)
-        for path in out:
-            out[path].append(np.asarray(values[path], dtype=float).tolist())
+    history = jax.tree_util.tree_map(to_host, _reported_history(params, scene, y_history,
+                                                                theta0))
+    for path in out:
+        out[path] = [np.asarray(v, dtype=float).tolist() for v in history[path][:steps]]
     return out
+
+
+# the bookkeeping around the solve, one compiled program each: as operations one by
+# one, each would be a program of its own to look up in every process
+
+
+@_jit
+def _start_point(scene, params):
+    """(theta0, y0): the free parameters' start values and the unconstrained start."""
+    theta0 = _params.start_values(scene, params)
+    return theta0, _params.initial_y(scene, params, theta0)
+
+
+@_jit
+def _reported_history(params, scene, y_history, theta0):
+    """:func:`_params.reported_values` at each step's y (stacked along axis 0)."""
+    return jax.vmap(lambda y: _params.reported_values(scene, params, y, theta0))(y_history)
 
 
 def _by_path(params, scene, values, std):
