@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 from . import cache
 
@@ -304,8 +305,8 @@ def call(name: str, fn: Callable, *args: Any, static: tuple = (),
             _kept(store, key, program)
         _programs[key] = program
     # the program takes its arguments' dtypes strongly (a weakly typed scalar's too)
-    strong = [jax.numpy.asarray(x, dtype=x.dtype) if getattr(x, "weak_type", False) else x
-              for x in leaves]
+    # (made on the host: a cast on the device is a program of its own to look up)
+    strong = [np.asarray(x) if getattr(x, "weak_type", False) else x for x in leaves]
     # on the one device it was compiled for
     return program(*jax.device_put(strong, jax.devices()[0]))
 

@@ -19,6 +19,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
@@ -46,7 +47,7 @@ class Response:
 
     def as_array(self, dtype) -> Array:
         """(1 for srgb else 0, G; 1 for linear): the curve as :func:`respond` takes it."""
-        return jnp.asarray([float(self.kind == "srgb"), self.gamma], dtype)
+        return jax.device_put(np.asarray([float(self.kind == "srgb"), self.gamma], dtype))
 
     def __call__(self, x: Array) -> Array:
         return respond(x, self.as_array(x.dtype))

@@ -233,11 +233,19 @@ def _stepped(solver, fn, y, args, leaves, where, good_y):
     return out[:3] + (result,) + out[4:]
 
 
+def _flat_on_host(y) -> np.ndarray:
+    """``ravel_pytree(y)[0]`` as a NumPy array, made on the host (each of JAX's own
+    operations outside a program is a program of its own to look up)."""
+    leaves = jax.tree_util.tree_leaves(y)
+    return np.concatenate([np.ravel(np.asarray(x)) for x in leaves]) if leaves else \
+        np.zeros((0,), np.float32)
+
+
 class _Evaluation:
     """The residuals r and their Jacobian J at a point y, and y flattened."""
 
     def __init__(self, fn, y, args):
-        self.y = np.asarray(ravel_pytree(y)[0])
+        self.y = _flat_on_host(y)
         if fn.mesh is None and traced.active():
             # the command line's: traced once per structure, across processes too
             self.r, self.J = traced.call("fit-jacobian", _jacobian_of, fn, y, args,
@@ -246,7 +254,7 @@ class _Evaluation:
             self.r, self.J = _jacobian(fn, y, args)
 
     def at(self, y) -> bool:
-        return np.array_equal(np.asarray(ravel_pytree(y)[0]), self.y)
+        return np.array_equal(_flat_on_host(y), self.y)
 
     def expansion(self) -> tuple:
         """``Linearised``'s args: the expansion at this point."""
@@ -267,16 +275,17 @@ def _solve(solver, fn, y0, args, max_steps, on_step=None, at_y0=None):
         made += 1
     # the solver moves z = y / scale (see column_scale)
     flat0, unravel = ravel_pytree(y0)
-    scale = jnp.asarray(column_scale(to_host(at_y0.J)), dtype=flat0.dtype)
+    scale_on_host = np.asarray(column_scale(to_host(at_y0.J)), dtype=flat0.dtype)
+    scale = jax.device_put(scale_on_host)  # (jnp.asarray would be a program of its own)
 
     def to_y(z):
         return unravel(z * scale)
 
     def expansion(at):
-        r, J, y_at = at.expansion()
-        return r, J * scale, y_at / scale
+        r, J, _ = at.expansion()
+        return r, J * scale, jax.device_put(np.asarray(at.y, J.dtype) / scale_on_host)
 
-    z0 = flat0 / scale
+    z0 = jax.device_put(at_y0.y / scale_on_host)  # at_y0 is at y0 by now
     leaves, where, terminate, result, z_eval = _start(solver, linear, z0, expansion(at_y0))
     z = good_z = z0
     at_y = at_good = at_last = at_y0

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import jax.numpy as jnp
+import jax
 import numpy as np
 
 import diffhall as dh
@@ -139,8 +139,11 @@ def prepare(
             raise dh.InputError(f"target for camera {name!r}: no pixel left to fit "
                                 f"({int(clipped.sum())} clipped, {int(masked.sum())} "
                                 "masked out)")
-        prepared.append(Target(jnp.asarray(array, dtype),
-                               jnp.asarray(fitted[:, :, None], dtype), curve.as_array(dtype)))
+        # cast on the host and put as it is: a cast on the device, or jnp.asarray of a
+        # NumPy array, is a program of its own to compile or look up
+        prepared.append(Target(jax.device_put(np.asarray(array, dtype)),
+                               jax.device_put(np.asarray(fitted[:, :, None], dtype)),
+                               curve.as_array(dtype)))
         responses.append(curve)
         info[name] = {"response": curve.label, "pixels": int(fitted.sum()),
                       "clipped": int(clipped.sum()), "masked": int((masked & ~clipped).sum()),
