@@ -237,8 +237,9 @@ def _flat_on_host(y) -> np.ndarray:
     """``ravel_pytree(y)[0]`` as a NumPy array, made on the host (each of JAX's own
     operations outside a program is a program of its own to look up)."""
     leaves = jax.tree_util.tree_leaves(y)
-    return np.concatenate([np.ravel(np.asarray(x)) for x in leaves]) if leaves else \
-        np.zeros((0,), np.float32)
+    if not leaves:
+        return np.asarray(ravel_pytree(y)[0])
+    return np.concatenate([np.ravel(np.asarray(x)) for x in leaves])
 
 
 class _Evaluation:
@@ -255,10 +256,6 @@ class _Evaluation:
 
     def at(self, y) -> bool:
         return np.array_equal(_flat_on_host(y), self.y)
-
-    def expansion(self) -> tuple:
-        """``Linearised``'s args: the expansion at this point."""
-        return self.r, self.J, jnp.asarray(self.y, dtype=self.J.dtype)
 
 
 def _solve(solver, fn, y0, args, max_steps, on_step=None, at_y0=None):
@@ -282,8 +279,8 @@ def _solve(solver, fn, y0, args, max_steps, on_step=None, at_y0=None):
         return unravel(z * scale)
 
     def expansion(at):
-        r, J, _ = at.expansion()
-        return r, J * scale, jax.device_put(np.asarray(at.y, J.dtype) / scale_on_host)
+        """``Linearised``'s args: the expansion at ``at``, in the solver's coordinates."""
+        return at.r, at.J * scale, jax.device_put(np.asarray(at.y, at.J.dtype) / scale_on_host)
 
     z0 = jax.device_put(at_y0.y / scale_on_host)  # at_y0 is at y0 by now
     leaves, where, terminate, result, z_eval = _start(solver, linear, z0, expansion(at_y0))
