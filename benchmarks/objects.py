@@ -65,28 +65,19 @@ def other_way(scene):
     one, built where it has none."""
     import dataclasses
 
-    import numpy as np
+    from diffhall import scene as scenes_module
 
-    from diffhall import bvh
-
-    def flip(group, boxes):
+    def flip(group, build):
         if group is None or not len(group.material):
             return group
         return dataclasses.replace(
-            group, hierarchy=None if group.hierarchy is not None else bvh.build(*boxes()))
+            group, hierarchy=None if group.hierarchy is not None else build(group))
 
-    def sphere_boxes():
-        c = np.asarray(scene.spheres.center)
-        r = np.asarray(scene.spheres.radius)[:, None]
-        return c, c - r, c + r
-
-    def triangle_boxes():
-        corners = np.asarray(tri.placed_vertices())
-        return corners.mean(axis=1), corners.min(axis=1), corners.max(axis=1)
-
-    tri = scene.triangles
-    return scene.replace(spheres=flip(scene.spheres, sphere_boxes),
-                         triangles=flip(tri, triangle_boxes))
+    # built as scenes build them
+    return scene.replace(
+        spheres=flip(scene.spheres, lambda s: scenes_module._sphere_hierarchy(s.center,
+                                                                               s.radius)),
+        triangles=flip(scene.triangles, scenes_module._triangle_hierarchy))
 
 
 def in_jax(scene):

@@ -900,9 +900,13 @@ def _with_hierarchy(triangles: Triangles) -> Triangles:
     there are enough of them to be searched so."""
     if len(triangles.material) < bvh.min_primitives("triangles"):
         return triangles
+    return dataclasses.replace(triangles, hierarchy=_triangle_hierarchy(triangles))
+
+
+def _triangle_hierarchy(triangles: Triangles) -> bvh.Hierarchy:
+    """The triangles' hierarchy, built from the boxes of where they are placed."""
     corners = np.asarray(triangles.placed_vertices(), dtype=float)
-    return dataclasses.replace(triangles, hierarchy=bvh.build(
-        corners.mean(axis=1), corners.min(axis=1), corners.max(axis=1)))
+    return bvh.build(corners.mean(axis=1), corners.min(axis=1), corners.max(axis=1))
 
 
 def _sphere_hierarchy(centres, radii) -> bvh.Hierarchy:
