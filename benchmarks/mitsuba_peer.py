@@ -28,6 +28,7 @@ import os
 import statistics
 import sys
 import time
+from typing import Any
 
 MAX_DEPTH = 4
 # Upper bound on ray queries per pixel of Mitsuba's path tracer at max_depth 4: up to
@@ -168,9 +169,9 @@ def _mitsuba():
     return dr, mi
 
 
-def _timed_forward(dr, mi, ms, repeats: int) -> tuple[float, list[float]]:
-    """The first render's time (Dr.Jit compiles its kernels) and ``repeats`` more
-    after one warm-up."""
+def _timed_forward(dr, mi, ms, repeats: int) -> tuple[float, list[float], Any]:
+    """The first render's time (Dr.Jit compiles its kernels), ``repeats`` more after
+    one warm-up, and the first render's image."""
 
     def forward():
         img = mi.render(ms, spp=1, seed=0)
@@ -179,7 +180,7 @@ def _timed_forward(dr, mi, ms, repeats: int) -> tuple[float, list[float]]:
         return img
 
     t = time.perf_counter()
-    forward()
+    image = forward()
     first = time.perf_counter() - t
     forward()
     times = []
@@ -187,7 +188,7 @@ def _timed_forward(dr, mi, ms, repeats: int) -> tuple[float, list[float]]:
         t = time.perf_counter()
         forward()
         times.append(time.perf_counter() - t)
-    return first, times
+    return first, times, image
 
 
 def _versions(dr, mi) -> dict:
@@ -211,7 +212,7 @@ def run_objects(size: int, repeats: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="diffhall-peer-") as folder:
         for key, make, _ in objects.scenes(size):
             ms = mi.load_dict(bench_dict(make(), size, folder))
-            first, times = _timed_forward(dr, mi, ms, repeats)
+            first, times, _ = _timed_forward(dr, mi, ms, repeats)
             out["scenes"][key] = dict(first_s=round(first, 3), forward_times_s=times,
                                       forward_s=statistics.median(times))
             print(f"{key}: {out['scenes'][key]}", file=sys.stderr, flush=True)
@@ -230,8 +231,7 @@ def run(size: int, repeats: int) -> dict:
     key = next(k for k in mi.traverse(ms).keys()
                if k.startswith("diffuse_sphere") and k.endswith("bsdf.reflectance.value"))
 
-    first, fwd = _timed_forward(dr, mi, ms, repeats)
-    target = mi.render(ms, spp=1, seed=0)
+    first, fwd, target = _timed_forward(dr, mi, ms, repeats)
 
     params = mi.traverse(ms)
 
